@@ -454,8 +454,8 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
                     run["patterns"][run["j"]] = unit_pattern(run["V"], run["step"].lo, run["step"].hi)
             caches[sched.first] = ActiveSetCache.from_samples(net, run["patterns"][sched.first], optimal)
         cand = replace(base, polish=sched, cache=caches.get(sched.first))
-        res = evaluate_batch(cand, X)
-        err = np.abs(res.U - U_star).max(axis=1)
+        res = evaluate_batch(cand, X[measure_rows])  # the work on random states; the box's vertices
+        err = np.abs(res.U - U_star[measure_rows]).max(axis=1)  # are checked once, for the choice
         row = {**info, "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps",
                "cached_sets": 0 if cand.cache is None else cand.cache.n_sets,
                "layers_mean": float(res.layers.mean()), "layers_max": int(res.layers.max()),
@@ -468,7 +468,11 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
             ok_rows.append((row, cand, res, err))
         return row["work"] if row["uncertified"] == 0 else np.inf
 
-    say("build: measuring the work of each candidate on the sampled states")
+    n_vert = vertices.shape[0]
+    measure_rows = np.arange(n_vert, n_vert + min(int(check_samples), 1000))
+    if measure_rows.size == 0:
+        measure_rows = np.arange(X.shape[0])
+    say(f"build: measuring the work of each candidate on {measure_rows.size} sampled states")
     first = [measure(info, base, caches, SCHEDULES[0]) for info, base, caches in bases]
     for i in np.argsort(first)[:3]:
         info, base, caches = bases[i]
@@ -484,6 +488,8 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     best = min(near, key=lambda r: (r[0]["work"], r[0]["depth"] * r[0]["layer_cost"]))
     least = min(r[0]["work"] for r in ok_rows)
     row, built, res, err = best
+    res = evaluate_batch(built, X)  # the chosen network on every sampled state and vertex
+    err = np.abs(res.U - U_star).max(axis=1)
     fastest = min((r for r in rows if r.get("certified")), key=lambda r: r["rate"])
     why = (f"the least measured work on the sampled states ({row['work']:.0f} multiply-adds per state; "
            f"{least:.0f} for the cheapest candidate of any worst case) among the candidates whose "

@@ -1,7 +1,7 @@
 """Inverse LQR, the gauge of the condensed QP and the region LMIs (private; see :mod:`lurie_cert.converse`).
 
 Everything here depends on the model ``(A, B)`` and the costs only, never on
-the data: the inverse-LQR family of an interior gain (DESIGN-NOTES §7, step
+the data: the inverse-LQR family of an interior gain (docs/design-notes.md §7, step
 2), the gauge ``(S - A'SA, -B'SB, S)`` that no law can see, the
 best-conditioned member of a cost's scale-and-gauge class, and the paper's
 region LMIs with the right signs.

@@ -5,7 +5,7 @@
  *     zeta = x C1 + c0,  v_0 = 0,
  *     s_j   = v_j - clip(v_j, lo(x), hi(x))              (dead zone)
  *     v_j+1 = v_j A1 + s_j B1 + zeta                     (A1 = K', B1 = ((I-K) D)')
- *     b_j+1 = factor ||(v_j+1 - v_j) R||,  R = P^(1/2)   (a posteriori, DESIGN-NOTES 5)
+ *     b_j+1 = factor ||(v_j+1 - v_j) R||,  R = P^(1/2)   (a posteriori, docs/design-notes.md §5)
  *
  * A state stops at the first layer with b <= tol (certified networks), or
  * when the verified polish (lurie_cert/polish.py) certifies a point within

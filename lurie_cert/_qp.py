@@ -2,7 +2,7 @@
 
 One implementation of each mechanism that the exact solver, the network
 polish, the piecewise-affine laws and the converse share.  The QP is ours
-(DESIGN-NOTES §1)::
+(docs/design-notes.md §1)::
 
     min_u  u'Hu + 2 f'u   s.t.   G u <= b,        f = F x,  b = S_u x + w
 

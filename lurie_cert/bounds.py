@@ -1,4 +1,4 @@
-"""Error bounds and certified depth for unrolled networks (DESIGN-NOTES §5).
+"""Error bounds and certified depth for unrolled networks (docs/design-notes.md §5).
 
 A circle (diagonal-multiplier) certificate with Lyapunov matrix ``P`` and
 rate ``ρ`` is *incremental*: the dead-zone increments ``σ(a) - σ(b)`` are

@@ -2,7 +2,7 @@
 
 ``build_network`` is the pipeline behind ``lurie-cert build``:
 
-1. the merged implicit network (DESIGN-NOTES §3) under each candidate row
+1. the merged implicit network (docs/design-notes.md §3) under each candidate row
    scaling (§4): Jacobi, and the minimum-condition-number scaling centred
    arithmetically (best for K = 0) or geometrically (best for the optimal
    gain, :mod:`lurie_cert.spectral`);
@@ -14,7 +14,7 @@
 4. the work each candidate actually needs on sampled states, with the
    verified polish (:mod:`lurie_cert.polish`) on a few schedules: the gain
    that certifies fastest is not the one that identifies the active set
-   fastest (DESIGN-NOTES §8), and every candidate is sound, so the cheapest
+   fastest (docs/design-notes.md §8), and every candidate is sound, so the cheapest
    is kept;
 5. a check of the chosen network against the exact MPC on sampled states:
    every reported bound must hold, or nothing is built.
@@ -207,7 +207,7 @@ _MEASURE_CAP = 4096  # layers run on the samples to measure a network without a 
 def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say):
     """A network without a convergence certificate: every evaluation is certified at run time.
 
-    No slope-class certificate can exist here (``obs``: DESIGN-NOTES §2).
+    No slope-class certificate can exist here (``obs``: docs/design-notes.md §2).
     The network is the K = 0 unrolling with the unit scaling that puts the
     spectrum of ``I - D`` in [0, 1] (its layer map is then averaged and its
     iterates converge, without a rate); the polish certifies each state by
@@ -327,10 +327,10 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
         work and the check against the exact MPC.
     soft : float, optional
         Make the state (and other general) bounds soft, penalised by
-        ``soft * s²`` (:func:`lurie_cert.mpc.soften`): the network is then
+        ``soft * s²`` (``lurie_cert.mpc.soften``): the network is then
         that of the soft MPC, with a global certificate where one exists,
         and the result reports a certified bound on the constraint
-        violation over the box (:func:`soft_violation_bound`).
+        violation over the box (``soft_violation_bound`` in this module).
     cache_samples : int, optional
         Other random states whose optimal active sets fill the active-set
         cache (:class:`lurie_cert.polish.ActiveSetCache`; default

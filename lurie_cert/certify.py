@@ -21,7 +21,7 @@ and SCS for large ones and the result says which ran.
 :func:`vertex_lower_bound` gives the matching lower bound: linear gains
 ``phi(y) = S y`` with ``S`` diagonal in ``[m, L]`` are in the class, so the
 worst-case rate is at least ``max_S rho(A + B S (I - D S)^-1 C)``
-(DESIGN-NOTES section 5).  It is reported beside every rate.
+(docs/design-notes.md §5).  It is reported beside every rate.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ __all__ = [
 ]
 
 #: Above this many channels ``solver="auto"`` uses SCS (Clarabel factorises
-#: one dense block of the PSD cone's svec, about O(n^6); DESIGN-NOTES section 6).
+#: one dense block of the PSD cone's svec, about O(n^6); docs/design-notes.md §6).
 CLARABEL_MAX_CHANNELS = 16
 _SCS_OPTIONS = {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iters": 1500}
 #: SCS: strictness asked in the feasibility form (Schur >= eps I, P >= I).

@@ -1,7 +1,7 @@
 """Certificates for the unrolled network of an MPC problem.
 
 Global: the error dynamics ``e+ = K e + (I-K) D φ~(e)`` with φ~ slope
-restricted in [0, 1] (DESIGN-NOTES §1), certified by
+restricted in [0, 1] (docs/design-notes.md §1), certified by
 :func:`lurie_cert.certify.certify_rate` over the whole slope class.  Where
 ``D`` has an eigenvalue 1 no global certificate can exist (§2) and we say
 why instead.
@@ -133,7 +133,7 @@ def _gain(gain, p, parse_gain):
 
 
 #: ``scaling="auto"`` of certify_network: the candidates, by resolved name.
-#: K = 0 and K = k I certify best with the arithmetic centring (DESIGN-NOTES §4).
+#: K = 0 and K = k I certify best with the arithmetic centring (docs/design-notes.md §4).
 _AUTO = (("jacobi", "jacobi", "arithmetic"), ("min-condition (arithmetic)", "auto", "arithmetic"))
 
 

@@ -8,7 +8,7 @@ printed there with ``P_i, Q, R ≺ 0`` (and ``≻`` in the LMI): the signs are
 wrong, the decrease condition needs ``P_i ≻ 0, Q ⪰ 0, R ≻ 0``
 (:func:`region_lmis`).  Even with the right signs they are only a decrease
 condition: any stabilising law satisfies them with small enough ``Q, R``,
-so they do not pin the costs down (DESIGN-NOTES §7).  This module instead
+so they do not pin the costs down (docs/design-notes.md §7).  This module instead
 recovers costs that *reproduce the law*:
 
 1. **PWA law** (:mod:`lurie_cert.pwa`): pieces from samples, an MPC or a
@@ -36,7 +36,7 @@ recovers costs that *reproduce the law*:
    fixed there), ``P = L_P L_P'`` keep ``Q, P ⪰ 0`` and ``R ≻ 0``.  The MPC
    law is piecewise affine in x and, on a fixed active set, smooth in the
    costs: the Jacobian is the exact derivative of the active set's KKT
-   system (the QP core :mod:`lurie_cert._qp`).
+   system (the QP core ``lurie_cert._qp``).
 5. **Validation**: the MPC is re-solved with the recovered costs
    (:meth:`MPCProblem.from_arrays` and :func:`solve_exact`) at held-out
    states; errors are relative to ``u_max - u_min`` (or the sample range of
@@ -122,7 +122,7 @@ class _Model:
         return MPCProblem.from_arrays(self.A, self.B, Q, R, N=self.N, P=P, **self.bounds)
 
     def HF(self, Q, R, P):
-        """Condensed H and F; linear in (Q, R, P) (DESIGN-NOTES §1)."""
+        """Condensed H and F; linear in (Q, R, P) (docs/design-notes.md §1)."""
         n, N = self.n, self.N
         G3 = self.Gam.reshape(N, n, -1)
         P3 = self.Phi.reshape(N, n, -1)
@@ -539,7 +539,7 @@ def recover(model, X: np.ndarray, U: np.ndarray, *, noise: float | None = None, 
     5. **Validation.** The MPC is re-solved exactly at the held-out states
        (or ``X_held``) and at the training states; the data are reproduced
        when both errors are consistent with the noise: the largest below
-       :func:`max_tolerance`, the RMS below :func:`rms_tolerance`.
+       ``max_tolerance``, the RMS below ``rms_tolerance`` (in this module).
     6. **Identification.** The posterior standard deviations of the cost
        directions (``_converse_fit._uncertainty``): ``(Q, R)`` is identified
        when every direction beyond scale and gauge is determined to

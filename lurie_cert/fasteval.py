@@ -4,7 +4,7 @@ Layers ``v+ = v K' + σ(v) ((I-K) D)' + ζ(x)`` run from ``v = 0``.  A state
 stops at the first layer where either
 
 * (certified networks) the a posteriori bound ``c ρ/(1-ρ) ||v_j - v_{j-1}||_P``
-  (DESIGN-NOTES §5) is below the tolerance, or
+  (docs/design-notes.md §5) is below the tolerance, or
 * the verified polish (:mod:`lurie_cert.polish`), tried on the schedule of
   the file when the units' active set has changed, returns a point whose
   duality-gap bound is below the tolerance (``polished``);

@@ -2,22 +2,22 @@
 
 A gain ``K`` means nothing without the row scaling of the units it acts on:
 scaling unit i by ``s_i`` changes ``D`` to ``I - diag(s) M diag(s)``
-(DESIGN-NOTES §4), and the same matrix ``K`` then certifies a different
+(docs/design-notes.md §4), and the same matrix ``K`` then certifies a different
 rate, or none.  ``lurie-cert synthesize --out K.npz`` therefore writes a
 *gain file* (``.npz``, no pickle), format ``lurie-cert-gain`` version 1:
 
-=============== ==========================================================
-``K``           (p, p) the unrolling gain
-``scale``       (p,) the row-scaling vector ``s`` of the units
-``scaling``     its name: ``none``, ``jacobi``, ``min-condition (arithmetic)``,
-                ``min-condition (geometric)`` (informational: ``scale`` is used)
-``formulation`` ``merged`` or ``paper``
-``units``       p
-``rate``        the certified rate when it was synthesised (NaN if none)
+============================== ==================================================================
+``K``                          (p, p) the unrolling gain
+``scale``                      (p,) the row-scaling vector ``s`` of the units
+``scaling``                    its name: ``none``, ``jacobi``, ``min-condition (arithmetic)``,
+                               ``min-condition (geometric)`` (informational: ``scale`` is used)
+``formulation``                ``merged`` or ``paper``
+``units``                      p
+``rate``                       the certified rate when it was synthesised (NaN if none)
 ``structure``, ``multiplier``  how it was synthesised
-``fingerprint`` :func:`qp_fingerprint` of the problem's condensed QP
-``sha256``      digest of all the other fields (corruption only)
-=============== ==========================================================
+``fingerprint``                :func:`qp_fingerprint` of the problem's condensed QP
+``sha256``                     digest of all the other fields (corruption only)
+============================== ==================================================================
 
 ``lurie-cert certify PROBLEM --gain K.npz`` rebuilds the network of PROBLEM
 with the file's formulation and scaling vector, and refuses a gain whose

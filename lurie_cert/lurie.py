@@ -20,7 +20,7 @@ The functions need not be odd.  The same ``(m, L)`` holds on every channel.
 
 The unrolled MPC network with acceleration gain ``K`` has the error dynamics
 ``e+ = K e + (I - K) D phi~(e)`` with ``phi~`` slope-restricted in ``[0, 1]``
-(DESIGN-NOTES section 1); :meth:`LurieSystem.from_network_error` builds it.
+(docs/design-notes.md §1); :meth:`LurieSystem.from_network_error` builds it.
 The first-order methods of Lessard, Recht & Packard (SIAM J. Optim. 2016,
 section 2) on a scalar strongly convex ``f`` with ``m I <= f'' <= L I`` are
 Lurie systems with ``phi = f'`` and one channel (``p = 1``):
@@ -234,7 +234,7 @@ class LurieSystem:
         -------
         LurieSystem
             ``A = K``, ``B = (I - K) D``, ``C = I``, no feedthrough, slope
-            ``[0, 1]`` (DESIGN-NOTES section 1).
+            ``[0, 1]`` (docs/design-notes.md §1).
         """
         D = _as_matrix(D, "D")
         if D.shape[0] != D.shape[1]:

@@ -1,6 +1,6 @@
 """MPC problems and their condensed quadratic programs.
 
-Conventions (DESIGN-NOTES §1).  MPC at state ``x``::
+Conventions (docs/design-notes.md §1).  MPC at state ``x``::
 
     min  x_N' P x_N + sum_{i=0}^{N-1} (x_i' Q x_i + u_i' R u_i)
     s.t. x_{i+1} = A x_i + B u_i,  x_0 = x,
@@ -191,7 +191,7 @@ class QP:
 
 @dataclass(frozen=True)
 class MPCProblem:
-    """Linear-quadratic MPC problem (DESIGN-NOTES §1).
+    """Linear-quadratic MPC problem (docs/design-notes.md §1).
 
     Use :meth:`from_arrays` (or :func:`lurie_cert.io.load_problem`) to build
     one; the constructor itself does not validate.
@@ -298,7 +298,7 @@ class MPCProblem:
 
 
 def condense(problem):
-    """Condense an :class:`MPCProblem` into a :class:`QP` (DESIGN-NOTES §1).
+    """Condense an :class:`MPCProblem` into a :class:`QP` (docs/design-notes.md §1).
 
     Rows are ordered stage by stage: for each stage the input rows
     (upper then lower, per component), then the predicted-state rows of the
@@ -367,7 +367,7 @@ def soften(problem, weight):
 
     Every bound ``lo <= g u <= hi`` that is not a simple input bound becomes
     ``lo <= g u + s <= hi`` with its own free slack ``s``, penalised by
-    ``weight * s²`` in the cost (DESIGN-NOTES §8).  The decision variables
+    ``weight * s²`` in the cost (docs/design-notes.md §8).  The decision variables
     are ``(u, s)``: each softened bound brings one unit and one variable, so
     the network has no more units than variables and a global certificate
     can exist.  A slack that is not bounded (rather than ``s >= 0``) keeps

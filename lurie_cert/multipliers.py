@@ -18,7 +18,7 @@ Recht & Packard 2016, Theorem 4).  The multiplier only changes ``W`` and
 the filter; circle and Zames-Falb are blocks added to ``W``.  Certification
 and synthesis both build (LMI) through :func:`lmi_expression` (Schur form,
 linear in ``P`` and ``P [A B]``, no ``X' P X`` product for CVXPY to expand;
-DESIGN-NOTES section 6) and verify it through :func:`dissipation_matrix`.
+docs/design-notes.md §6) and verify it through :func:`dissipation_matrix`.
 
 Notation per channel ``i`` (slope in ``[m, L]``, ``phi(0) = 0`` after the
 shift to the fixed point):
@@ -36,7 +36,7 @@ Circle / sector block (pointwise, diagonal ``T >= 0``)::
 
 It holds for differences of two trajectories too (the slope condition is
 incremental), so the circle certificate is incremental: a contraction in the
-``P``-norm (DESIGN-NOTES section 5).
+``P``-norm (docs/design-notes.md §5).
 
 Zames-Falb FIR block of order ``l`` (one multiplier per channel, non-odd,
 slope-restricted; discrete Zames-Falb, Willems & Brockett 1968; rho-weighted
@@ -396,7 +396,7 @@ def lmi_expression(P, PAB, W, rho2, n_ch):
     It is ``>= 0`` exactly when (LMI) holds (given ``P > 0``) and it is linear
     in ``P``, in ``P [A B]`` and in ``W``.  Certification passes
     ``PAB = P @ [A_hat, B_hat]``; synthesis passes its change of variables
-    (``Z = P K``, DESIGN-NOTES section 5).
+    (``Z = P K``, docs/design-notes.md §5).
 
     Parameters
     ----------

@@ -27,7 +27,7 @@ forger, who can recompute it; that is what the re-derivation is for (a
 forged weight, threshold, rate, depth, bound or tolerance is refused
 because it no longer matches the mathematics) and, for the provenance,
 which no mathematics checks, what the optional Ed25519 signature is for
-(:func:`sign_network`, ``load_network(..., public_key=...)``).
+(``save_network(..., sign_key=...)``, ``load_network(..., public_key=...)``).
 """
 
 from __future__ import annotations

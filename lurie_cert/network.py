@@ -10,11 +10,11 @@ The implicit network is::
 * formulation ``"paper"`` (lem:imp_NN): one unit per one-sided QP row,
   ``lo = -inf``, ``hi = 0``, ``D = I - G H^-1 G'``, ``ζ = -(S x + w)``,
   ``S = S_u + G H^-1 F``, ``W_f = -H^-1 G'``, ``Y_f = -H^-1 F``.
-* formulation ``"merged"`` (DESIGN-NOTES §3): one unit per bound
+* formulation ``"merged"`` (docs/design-notes.md §3): one unit per bound
   ``lo <= g u <= hi``, two-sided where the QP has both sides; ``z = g u + ν``
   with ``ν = dz(z)``, ``D = I - g H^-1 g'``, ``ζ = -g H^-1 F x``.
 
-Row scaling (DESIGN-NOTES §4) multiplies unit i by ``s_i > 0``: ``D`` becomes
+Row scaling (docs/design-notes.md §4) multiplies unit i by ``s_i > 0``: ``D`` becomes
 ``I - diag(s) M diag(s)``; ``ζ``, the thresholds and ``W_f`` scale with it,
 and ``u*`` is unchanged.
 
@@ -482,7 +482,7 @@ def unroll(net, X, *, depth, gain=0.0, V0=None, record=False, dtype=np.float64):
 
 @dataclass(frozen=True)
 class Obstruction:
-    """Why no certificate over the whole slope class can exist (DESIGN-NOTES §2).
+    """Why no certificate over the whole slope class can exist (docs/design-notes.md §2).
 
     If ``g' v = 0`` for some ``v != 0`` then ``D v = v``; with ``φ~`` the
     identity (which is in the slope class) ``e = v`` is a fixed error of the

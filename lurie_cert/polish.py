@@ -9,7 +9,7 @@ space (the Schur complement of the QP's KKT system on the active rows)::
 
 and ``u(σ) = Y_f x + W_f σ`` is the minimiser of the Lagrangian at the
 multipliers that ``σ`` encodes.  The result is accepted only with a
-certificate (:func:`lurie_cert._qp.gap_bound`): the point ``ū`` (``u(σ)``
+certificate (``lurie_cert._qp.gap_bound``): the point ``ū`` (``u(σ)``
 projected onto the simple bounds, active ones snapped exactly onto their
 bound) is primal feasible, the multipliers have the right sign, and the
 duality gap bounds ``||ū - u*||_H``, hence every entry of the first move.

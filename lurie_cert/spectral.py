@@ -1,7 +1,7 @@
 """Closed-form circle certificates and gains for unrolled-network error dynamics.
 
 The error of an unrolled network obeys ``e+ = K e + (I - K) D φ(e)`` with φ
-diagonal and slope-restricted in [0, 1] (DESIGN-NOTES §1), and its ``D =
+diagonal and slope-restricted in [0, 1] (docs/design-notes.md §1), and its ``D =
 I - S M S`` is symmetric.  Write ``D = U Λ U'``.  When the gain commutes
 with D in the sense ``K = U diag(κ) U'`` (K = 0, K = kI, any polynomial in
 D), take ``P = U diag(π) U'`` and the multiplier ``T = τ I``.  Since

@@ -2,11 +2,11 @@
 
 The network ``w[j+1] = K w[j] + (I - K)(D relu(w[j]) + zeta)`` has the error
 dynamics ``e+ = K e + (I - K) D phi~(e)`` with ``phi~`` slope-restricted in
-``[0, 1]`` (DESIGN-NOTES section 1).  :func:`synthesize_gain` looks for the
+``[0, 1]`` (docs/design-notes.md §1).  :func:`synthesize_gain` looks for the
 ``K`` with the fastest certified rate:
 
 * ``structure="full"``, circle: the change of variables ``Z = P K`` makes
-  (LMI) linear in ``(P, Z, T)`` (DESIGN-NOTES section 5):
+  (LMI) linear in ``(P, Z, T)`` (docs/design-notes.md §5):
   ``P [A B] = [Z, (P - Z) D]``.  Bisect on ``rho``; ``K = P^-1 Z``.
 * ``structure="diagonal"``: the same with ``P`` and ``Z`` diagonal (then
   ``K = P^-1 Z`` is diagonal) -- a restriction, so sound -- followed by

@@ -5,7 +5,7 @@ document and says what it checked:
 
 * a **network file** (``.npz`` from ``build``, format ``lurie-cert-network``
   version 2): everything is re-derived from the problem stored in it and
-  every claim re-checked by :func:`lurie_cert.netfile.check_network_arrays`
+  every claim re-checked by ``lurie_cert.netfile.check_network_arrays``
   (the checks ``evaluate`` makes when loading), plus: no field outside the
   format, the scaling's name against its vector where the name determines
   it, and what no mathematics checks (provenance; the signature when no key
@@ -31,7 +31,7 @@ informational and reported so):
 ``kind``
     ``"network"``: the error dynamics of an unrolled MPC network,
     ``e+ = K e + (I-K) D φ(e)`` with φ diagonal and slope-restricted in
-    [0, 1] (DESIGN-NOTES §1); or ``"lurie"``: a general Lurie system.
+    [0, 1] (docs/design-notes.md §1); or ``"lurie"``: a general Lurie system.
 ``certified``, ``rate``
     The claim: ``true`` and the rate ρ in (0, 1).
 ``lyapunov``

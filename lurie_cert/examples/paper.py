@@ -11,7 +11,7 @@ unrolled network for three gains K, the closed loop from x0 = [-200, -200],
 the control action over the state space, the warm-started residuals along
 the trajectory), measures each claim the paper makes about them, compares
 the QP of the authors' public script with the true condensed QP
-(DESIGN-NOTES section 1), measures how much merging and row scaling shorten
+(docs/design-notes.md §1), measures how much merging and row scaling shorten
 the network (sections 3-4), and adds the certificates when
 :mod:`lurie_cert.certify` and :mod:`lurie_cert.synthesize` are installed.
 Every number in the generated Markdown is computed by this module; nothing
@@ -61,7 +61,7 @@ __all__ = [
 A_PAPER = np.array([[4.0 / 3.0, -2.0 / 3.0], [1.0, 0.0]])
 B_PAPER = np.array([[0.0], [1.0]])
 Q_PAPER = np.array([[1.0, -2.0 / 3.0], [-2.0 / 3.0, 3.0 / 2.0]])
-#: The authors' script uses 3/22 where the paper prints 3/2 (DESIGN-NOTES §1).
+#: The authors' script uses 3/22 where the paper prints 3/2 (docs/design-notes.md §1).
 Q_SCRIPT = np.array([[1.0, -2.0 / 3.0], [-2.0 / 3.0, 3.0 / 22.0]])
 R_PAPER = np.array([[1.0]])
 #: The paper's terminal cost P~ (four digits, and not the DARE solution).
@@ -96,7 +96,7 @@ def paper_problem(*, terminal="paper"):
     ----------
     terminal : {"paper", "dare"}
         ``"paper"`` uses the printed P~; ``"dare"`` the DARE solution for
-        Q~, R~ (the terminal cost DESIGN-NOTES §4 measured with).
+        Q~, R~ (the terminal cost docs/design-notes.md §4 measured with).
     """
     if terminal not in ("paper", "dare"):
         raise InputError(f"terminal must be 'paper' or 'dare', found {terminal!r}")
@@ -147,7 +147,7 @@ def paper_network(problem):
 
 
 def unit_eigenvalue_count(D, *, tol=1e-9):
-    """Number of eigenvalues of the symmetric ``D`` within ``tol`` of 1 (DESIGN-NOTES §2)."""
+    """Number of eigenvalues of the symmetric ``D`` within ``tol`` of 1 (docs/design-notes.md §2)."""
     ev = np.linalg.eigvalsh(0.5 * (np.asarray(D) + np.asarray(D).T))
     return int(np.sum(np.abs(ev - 1.0) <= tol))
 
@@ -623,7 +623,7 @@ def _certified_depth_section(problem, *, synthesis=None, measured=None):
     """Markdown for the certified-depth section, or "" without :mod:`lurie_cert.bounds`.
 
     PLACE RESERVED FOR THE CERTIFIED-DEPTH SECTION (lead engineer,
-    :mod:`lurie_cert.bounds`, DESIGN-NOTES §5).  Returns "" when
+    :mod:`lurie_cert.bounds`, docs/design-notes.md §5).  Returns "" when
     ``lurie_cert.bounds`` (or the certifier) is not importable, or when a
     bound cannot be computed, so the report never shows a depth it did not
     compute.  The version below is a minimal one: the a priori Banach bound
@@ -1024,7 +1024,7 @@ def run_report(out_dir, *, quick=False):
                    "worst_sample": r["layers"][2] if r["reached"][2] else None}
         for r in depth_rows
     }
-    # the same two states with the DARE terminal cost (what DESIGN-NOTES §4 used)
+    # the same two states with the DARE terminal cost (what docs/design-notes.md §4 used)
     dare = paper_problem(terminal="dare")
     u2_dare = np.asarray(solve_exact(dare, X2, raise_infeasible=True).u)
     dare_rows = []

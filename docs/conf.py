@@ -64,4 +64,5 @@ numpydoc_xref_param_type = False
 
 html_theme = "alabaster"
 html_title = f"lurie-cert {release}"
-html_theme_options = {"description": "Certified unrolled-MPC networks", "fixed_sidebar": True}
+html_theme_options = {"description": "Certified unrolled-MPC networks", "page_width": "1100px"}
+html_static_path = ["_static"]  # custom.css: wrap long command output

@@ -24,33 +24,62 @@ import types
 
 from docutils import nodes
 from docutils.parsers.rst import Directive
+from sphinx import addnodes
 from sphinx.util.nodes import make_refnode
 
 _NOTES = re.compile(r"docs/design-notes\.md §(\d+)")
 
 
 class TopLevel(Directive):
-    """Table: name in ``lurie_cert.__all__``, kind, where it is documented."""
+    """Table: name in ``lurie_cert.__all__``, and the module documenting it."""
 
     def run(self):
         import lurie_cert
 
-        rows = []
+        table = nodes.table()
+        group = nodes.tgroup(cols=2)
+        table += group
+        group += nodes.colspec(colwidth=1)
+        group += nodes.colspec(colwidth=1)
+        head = nodes.thead()
+        head += _row(nodes.Text("name"), nodes.Text("documented in"))
+        group += head
+        body = nodes.tbody()
         for name in lurie_cert.__all__:
             obj = getattr(lurie_cert, name)
             if isinstance(obj, types.ModuleType):
                 # a lazy name equal to its module's name (certify_network)
                 # is shadowed by the submodule once that is imported
                 obj = getattr(obj, name)
-            module = obj.__module__
+            # where it is documented: the module the package loads it from
+            # (a private module's names are documented where re-exported)
+            lazy = getattr(lurie_cert, "_LAZY", {})
+            module = f"lurie_cert.{lazy[name]}" if name in lazy else obj.__module__
             kind = "class" if isinstance(obj, type) else "func"
             if isinstance(obj, type) and issubclass(obj, BaseException):
                 kind = "exc"
-            rows.append(f"   * - :py:{kind}:`lurie_cert.{name} <{module}.{name}>`\n     - :py:mod:`{module}`")
-        text = ".. list-table::\n   :header-rows: 1\n\n   * - name\n     - module\n" + "\n".join(rows)
-        node = nodes.container()
-        self.state.nested_parse(_lines(text), self.content_offset, node)
-        return node.children
+            body += _row(_xref(kind, f"{module}.{name}", f"lurie_cert.{name}"), _xref("mod", module, module))
+        group += body
+        return [table]
+
+
+def _xref(kind, target, text):
+    """A Python-domain cross-reference that must resolve (nitpicky)."""
+    ref = addnodes.pending_xref("", refdomain="py", reftype=kind, reftarget=target,
+                                refexplicit=True, refwarn=True)
+    ref += nodes.literal(text, text)
+    return ref
+
+
+def _row(*cells):
+    row = nodes.row()
+    for cell in cells:
+        entry = nodes.entry()
+        para = nodes.paragraph()
+        para += cell
+        entry += para
+        row += entry
+    return row
 
 
 class CLIHelp(Directive):
@@ -74,12 +103,6 @@ class CLIHelp(Directive):
             self.state.document.note_explicit_target(section)
             out.append(section)
         return out
-
-
-def _lines(text):
-    from docutils.statemachine import StringList
-
-    return StringList(text.splitlines(), source="lurie-cert-toplevel")
 
 
 def _design_notes_links(app, what, name, obj, options, lines):

@@ -31,7 +31,7 @@ from .errors import InputError, NotCertifiable
 from .netfile import BuiltNetwork, PolishSchedule
 from .network import implicit_network, obstruction
 
-__all__ = ["build_network", "synthesize_network", "BuildResult", "SCHEDULES"]
+__all__ = ["build_network", "synthesize_network", "BuildResult", "NetworkSynthesis", "SCHEDULES"]
 
 # Polish schedules tried on the samples: (first layer, every, active-set steps).  Every
 # candidate is measured with the first; the best three with all of them.
@@ -40,16 +40,51 @@ SCHEDULES = (PolishSchedule(1, 1, 8), PolishSchedule(1, 1, 4), PolishSchedule(2,
 _SIMD = 4  # a layer runs over SIMD lanes of states; the polish is scalar
 
 
+_SCALING_NAMES = {"none": "none", "jacobi": "jacobi", "auto": "min-condition (geometric)"}
+
+
+@dataclass(frozen=True)
+class NetworkSynthesis:
+    """Outcome of :func:`synthesize_network`: the network (named by the scaling it uses) and its gain.
+
+    Attributes
+    ----------
+    net : ImplicitNetwork
+        ``net.scaling`` names the scaling actually used (``none``, ``jacobi``,
+        ``min-condition (geometric)``).
+    synthesis : Synthesis
+        The gain, its certificate (may be uncertified) and the lower bound.
+    """
+
+    net: object
+    synthesis: object
+
+    @property
+    def certified(self) -> bool:
+        return bool(self.synthesis.certified)
+
+    @property
+    def gain(self):
+        return np.asarray(self.synthesis.gain)
+
+    def summary(self) -> str:
+        return (f"{self.net.formulation} formulation, {self.net.scaling} scaling\n" + self.synthesis.summary())
+
+    def to_json(self) -> dict:
+        return {**self.synthesis.to_json(), "scaling": self.net.scaling,
+                "scale": np.asarray(self.net.scale).tolist(), "formulation": self.net.formulation}
+
+
 def synthesize_network(problem, *, formulation="merged", scaling="auto", structure="full",
-                       multiplier="circle", fir_order=1, progress=None):
+                       multiplier="circle", fir_order=1, progress=None) -> NetworkSynthesis:
     """Fastest certified gain for the network of ``problem``, over the candidate scalings.
 
     ``scaling="auto"`` tries Jacobi and the minimum-condition-number scaling
     (centred geometrically, which suits a synthesised gain;
     :mod:`lurie_cert.spectral`) and keeps the faster certified rate, Jacobi
     on ties, so it is never worse than Jacobi.  Raises
-    :class:`NotCertifiable` where no certificate can exist.  Returns
-    ``(name, net, synthesis)``; the synthesis may be uncertified.
+    :class:`NotCertifiable` where no certificate can exist.  Returns a
+    :class:`NetworkSynthesis`; the synthesis may be uncertified.
     """
     from .synthesize import synthesize_gain
 
@@ -57,13 +92,14 @@ def synthesize_network(problem, *, formulation="merged", scaling="auto", structu
     best = None
     for name in names:
         net = implicit_network(problem, formulation=formulation, scaling=name, centring="geometric")
+        net = net.with_scale(net.scale, _SCALING_NAMES.get(name, name))
         obs = obstruction(net)
         if obs is not None:
             raise NotCertifiable(obs.reason)
         syn = synthesize_gain(net.D, structure=structure, multiplier=multiplier, fir_order=fir_order,
                               progress=progress)
-        if best is None or (syn.certified and (not best[2].certified or syn.rate < best[2].rate - 1e-9)):
-            best = (name, net, syn)
+        if best is None or (syn.certified and (not best.certified or syn.rate < best.synthesis.rate - 1e-9)):
+            best = NetworkSynthesis(net, syn)
     return best
 
 
@@ -345,7 +381,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     """
     from .exact import fixed_point, solve_exact
     from .fasteval import evaluate_batch
-    from .network import unroll
+    from .network import layer_map
     from .polish import ActiveSetCache, unit_pattern
 
     say = progress or (lambda s: None)
@@ -360,7 +396,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
         hard = problem
         problem, n_soft = soften(problem, soft)
         if n_soft == 0:
-            raise InputError("--soft: the problem has no state or general bounds to soften")
+            raise InputError("soft constraints: the problem has no state or general bounds to soften")
         say(f"build: {n_soft} bounds made soft (weight {soft:g}); bounding their violation over the box")
         bound, detail = soft_violation_bound(hard, soft, box_lo, box_hi)
         soft_info = {"weight": float(soft), "softened_bounds": int(n_soft), "violation_bound": bound, **detail}
@@ -403,12 +439,20 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
                            "lower_bound": lb, "depth": int(bound.depth),
                            "layer_cost": _layer_cost(net.n_units, K)}, base, {}))
 
+    firsts = sorted({sched.first for sched in SCHEDULES})
+
     def measure(info, base, caches, sched):
         net, K = base.net, base.gain
         if n_cache and sched.first not in caches:
-            Vg = unroll(net, Xc, depth=sched.first, gain=K).V
-            caches[sched.first] = ActiveSetCache.from_samples(net, unit_pattern(Vg, *net.thresholds(Xc)),
-                                                              optimal)
+            # the guesses at the schedules' first layers, continuing one run as far as needed
+            run = caches.setdefault("run", {"step": layer_map(net, Xc, gain=K), "j": 0,
+                                            "V": np.zeros((Xc.shape[0], net.n_units)), "patterns": {}})
+            while run["j"] < sched.first:
+                run["V"] = run["step"](run["V"])
+                run["j"] += 1
+                if run["j"] in firsts:
+                    run["patterns"][run["j"]] = unit_pattern(run["V"], run["step"].lo, run["step"].hi)
+            caches[sched.first] = ActiveSetCache.from_samples(net, run["patterns"][sched.first], optimal)
         cand = replace(base, polish=sched, cache=caches.get(sched.first))
         res = evaluate_batch(cand, X)
         err = np.abs(res.U - U_star).max(axis=1)

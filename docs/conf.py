@@ -39,10 +39,12 @@ exclude_patterns = ["_build", "Thumbs.db", ".DS_Store"]
 
 # Every cross-reference must resolve (docs/_ext/lurie_docs.py resolves the
 # unqualified ones); only objects of other projects are exempt, because the
-# build is offline (no intersphinx inventories).
+# build is offline (no intersphinx inventories).  ``np``, ``sp``, ``sla``
+# and ``cp`` are the modules' import aliases, as they appear in string
+# annotations.
 nitpicky = True
 nitpick_ignore_regex = [
-    (r"py:.*", r"(numpy|np|scipy|cvxpy|cp|pathlib|onnx|control|collections\.abc|typing)(\..*)?"),
+    (r"py:.*", r"(numpy|np|scipy|sp|sla|cvxpy|cp|pathlib|onnx|control|collections\.abc|typing)(\..*)?"),
     (r"py:.*", r"(optional|array_like|array-like|callable|path-like|file-like)"),
 ]
 

@@ -98,12 +98,49 @@ def test_zames_falb_improves_on_momentum_methods():
 
 # ------------------------------------------------------------------ soundness
 
+def _small_gain_rate(A, B, C, D, slope):
+    """A rate that the circle criterion must certify: the Euclidean small-gain bound.
+
+    Loop transformation: ``phi(y) = c y + r psi(y)`` with ``c = (m+L)/2``,
+    ``r = (L-m)/2`` and ``psi`` incrementally 1-Lipschitz per channel.  With
+    ``M = (I - cD)^-1``, increments obey ``dy = M C dx + r M D dpsi`` and
+    ``dx+ = (A + c B M C) dx + r B (I + c M D) dpsi``, so
+    ``|dpsi| <= |dy|`` gives ``|dx+| <= rho |dx|`` with
+    ``rho = ||A_c|| + r ||B_c|| ||M C|| / (1 - r ||M D||)``.  That is the
+    circle LMI with ``P = I`` and ``T = tau I`` (one quadratic constraint:
+    the S-lemma is lossless), so ``certify_rate`` must find a rate ``<= rho``.
+    """
+    m, L = slope
+    c, r = 0.5 * (m + L), 0.5 * (L - m)
+    M = np.linalg.inv(np.eye(D.shape[0]) - c * D)
+    Ac = A + c * B @ M @ C
+    Bc = r * B @ (np.eye(D.shape[0]) + c * M @ D)
+    loop = r * np.linalg.norm(M @ D, 2)
+    assert loop < 1
+    return np.linalg.norm(Ac, 2) + np.linalg.norm(Bc, 2) * np.linalg.norm(M @ C, 2) / (1 - loop)
+
+
 def _random_certified(seed, *, with_D=False):
+    """A random Lurie system scaled so that its small-gain rate is ``target`` in [0.3, 0.9].
+
+    Returns the system, the rng and that rate, which every certificate must
+    match or beat (see :func:`_small_gain_rate`).
+    """
     rng = np.random.default_rng(seed)
-    A, B, C = random_lurie_data(rng, n=3, p=2, target=rng.uniform(0.3, 0.8))
+    A, B, C = random_lurie_data(rng, n=3, p=2, target=0.6)
     m = float(rng.choice([0.0, -0.3, 0.2]))
-    D = 0.2 * rng.normal(size=(2, 2)) if with_D else None
-    return LurieSystem(A, B, C, D, slope=(m, m + 1.0)), rng
+    slope = (m, m + 1.0)
+    D = 0.2 * rng.normal(size=(2, 2)) if with_D else np.zeros((2, 2))
+    c, r = m + 0.5, 0.5
+    while r * np.linalg.norm(np.linalg.solve(np.eye(2) - c * D, D), 2) > 0.5:
+        D = 0.5 * D
+    # Scaling A and B by a scales the small-gain rate by a (M and C are unchanged).
+    target = rng.uniform(0.3, 0.9)
+    a = target / _small_gain_rate(A, B, C, D, slope)
+    A, B = a * A, a * B
+    rate = _small_gain_rate(A, B, C, D, slope)
+    assert rate == pytest.approx(target)
+    return LurieSystem(A, B, C, D if with_D else None, slope=slope), rng, rate
 
 
 def _p_norm(P, x):
@@ -113,11 +150,10 @@ def _p_norm(P, x):
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000), with_D=st.booleans())
 def test_circle_certificate_bounds_every_trajectory(seed, with_D):
-    s, rng = _random_certified(seed, with_D=with_D)
+    s, rng, small_gain = _random_certified(seed, with_D=with_D)
     c = certify_rate(s)
-    if not c.certified:
-        assert c.lower_bound >= 0.98 or c.reason
-        return
+    assert c.certified, c.reason
+    assert c.rate <= small_gain + 2 * TOL
     assert c.incremental and c.bound_constant == 1.0
     assert c.lower_bound <= c.rate
     P, rho = np.asarray(c.lyapunov), c.rate
@@ -134,10 +170,10 @@ def test_circle_certificate_bounds_every_trajectory(seed, with_D):
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000))
 def test_zames_falb_certificate_bounds_trajectories_to_the_fixed_point(seed):
-    s, rng = _random_certified(seed)
+    s, rng, small_gain = _random_certified(seed)
     c = certify_rate(s, multiplier="zames-falb")
-    if not c.certified:
-        return
+    assert c.certified, c.reason
+    assert c.rate <= small_gain + 2 * TOL  # Zames-Falb contains the circle multiplier (h = 0)
     n = s.n_states
     Pxx = np.asarray(c.lyapunov)[:n, :n]
     const = c.bound_constant
@@ -168,13 +204,13 @@ def test_zames_falb_bound_constant_is_tight_enough_on_momentum():
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_lower_bound_and_simulation_below_certified_rate(seed):
-    s, _ = _random_certified(seed)
+    s, _, small_gain = _random_certified(seed)
     c = certify_rate(s, multiplier="zames-falb")
     lb = vertex_lower_bound(s)
     assert lb == c.lower_bound
-    if c.certified:
-        assert lb <= c.rate
-        assert simulated_worst_rate(s, n_trials=10, n_steps=80, seed=seed) <= c.rate + 1e-9
+    assert c.certified, c.reason
+    assert lb <= c.rate <= small_gain + 2 * TOL
+    assert simulated_worst_rate(s, n_trials=10, n_steps=80, seed=seed) <= c.rate + 1e-9
 
 
 def test_vertex_lower_bound_large_includes_all_ones_vertex():
@@ -184,7 +220,7 @@ def test_vertex_lower_bound_large_includes_all_ones_vertex():
     D = 0.5 * (X + X.T) / np.linalg.norm(X, 2)
     s = LurieSystem.from_network_error(0, D)
     lb = vertex_lower_bound(s)
-    assert lb >= np.max(np.abs(np.linalg.eigvalsh(D))) - 1e-12 or lb >= np.max(np.abs(np.linalg.eigvals(D)))
+    assert lb >= np.max(np.abs(np.linalg.eigvalsh(D))) - 1e-12
 
 
 # ----------------------------------------------------------- seed example

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._util import check_shape as _check_shape
 from .errors import DimensionError, InputError
 
 __all__ = ["LurieSystem"]
@@ -53,13 +54,6 @@ def _as_matrix(value, name):
     if arr.size and not np.all(np.isfinite(arr)):
         raise InputError(f"{name}: has non-finite entries (nan or inf)")
     return arr
-
-
-def _check_shape(arr, shape, name):
-    if arr.shape != shape:
-        raise DimensionError(
-            f"{name}: expected shape {shape[0]}x{shape[1]}, found {arr.shape[0]}x{arr.shape[1]}"
-        )
 
 
 def _slope_iv(slope):

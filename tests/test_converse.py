@@ -495,7 +495,7 @@ def _train_mlp(pr, box, s, hidden, seed):
 
 
 def test_fitted_mlp_recovers_costs_closer_to_the_mpc(seed_problem, tmp_path, capsys):
-    pytest.importorskip("sklearn")  # the optional 'converse' extra (in 'test' too)
+    import sklearn  # noqa: F401  (the 'converse' extra; the 'test' extra installs it, so missing fails)
     Ws, bs = _train_mlp(seed_problem, 60, 3000, (32, 32), 0)
     path = tmp_path / "mlp.npz"
     np.savez(path, **{f"W{k}": W for k, W in enumerate(Ws)}, **{f"b{k}": b for k, b in enumerate(bs)})

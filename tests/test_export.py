@@ -126,8 +126,8 @@ def test_c_export_weights_round_trip_exactly(net_files):
 
 
 def test_onnx_export_matches_evaluate(net_files, tmp_path, capsys):
-    ort = pytest.importorskip("onnxruntime")
-    pytest.importorskip("onnx")
+    import onnx  # noqa: F401  (the 'export' extra, installed by 'test')
+    import onnxruntime as ort
     for gain in ("zero", "full"):
         built = load_network(net_files[gain])
         out = tmp_path / f"{gain}.onnx"
@@ -148,7 +148,7 @@ def test_onnx_export_matches_evaluate(net_files, tmp_path, capsys):
 
 
 def test_onnx_export_into_directory(net_files, tmp_path):
-    pytest.importorskip("onnx")
+    import onnx  # noqa: F401  (the 'export' extra, installed by 'test')
     from lurie_cert.export import export_onnx
 
     built = load_network(net_files["zero"])

@@ -314,9 +314,7 @@ def test_cli_refuses_corrupt_network(net_files, tmp_path, capsys, kind):
     else:
         bad = tmp_path / "nothere.npz"
     np.save(tmp_path / "x.npy", _states(8, 5))
-    if kind in ("random", "truncated"):
-        # not recognisable as a network file: refused as a (bad) problem file
-        pass
+    # "random" and "truncated" are not recognisable as network files: refused as (bad) problem files
     code, out, err = _cli(capsys, "evaluate", bad, "--states", tmp_path / "x.npy",
                           "--output", tmp_path / "u.npy")
     assert code == 2

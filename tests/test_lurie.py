@@ -122,3 +122,13 @@ def test_simulate_matches_step():
         x = s.step(x, np.tanh)
     assert np.allclose(traj[-1], x)
     assert traj.shape == (6, 2)
+
+
+def test_shape_errors_use_the_one_message_style():
+    # lurie_cert._util.check_shape is the one shape check (mpc.py uses it too).
+    from lurie_cert.errors import DimensionError
+
+    with pytest.raises(DimensionError, match=r"C must have shape \(1, 2\), found \(2, 2\)"):
+        LurieSystem(np.eye(2), [[1.0], [0.0]], np.eye(2))
+    with pytest.raises(DimensionError, match=r"D must have shape \(1, 1\), found \(1, 2\)"):
+        LurieSystem(np.eye(2), [[1.0], [0.0]], [[1.0, 0.0]], [[0.5, 0.1]])

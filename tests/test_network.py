@@ -262,7 +262,7 @@ def test_seed_merged_jacobi_converges_within_60_layers(paper_problem, x):
     assert errors[-1] < 1e-6
     assert all(b < a for a, b in zip(errors, errors[1:])), errors
     # the first moves saturate at these states, so the network must get the clipping right
-    assert abs(U_star[0, 0]) == pytest.approx(10.0) or abs(U_star[0, 1]) == pytest.approx(10.0)
+    assert np.max(np.abs(U_star[0, :2])) == pytest.approx(10.0)
 
 
 @pytest.mark.parametrize("scaling,x,layers", [

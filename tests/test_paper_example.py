@@ -84,25 +84,20 @@ def test_report_measures_the_paper_claims(report):
 
 def test_certificates_when_available(report):
     _, s = report
-    if not s["certificates_available"]:
-        assert s["certified"] is True
-        pytest.skip("lurie_cert.certify not in this build")
+    assert s["certificates_available"]  # lurie_cert.certify ships with the package
     rates = s["rates"]
     assert all(r is None for r in rates["paper"].values())
     jac = rates["merged_jacobi_K0"]
     assert jac["rate"] == pytest.approx(0.7968, abs=5e-4)
     assert jac["lower_bound"] <= jac["rate"] + 1e-9
     assert s["certified"] is True
-    if "merged_jacobi_synthesised" in rates:
-        assert rates["merged_jacobi_synthesised"]["rate"] <= 0.6622 + 5e-4
+    assert rates["merged_jacobi_synthesised"]["rate"] <= 0.6622 + 5e-4
 
 
 # --------------------------------------------------------------------- facts
 
 def test_paper_problem_matches_the_shipped_toml():
     toml = REPO / "examples" / "paper.toml"
-    if not toml.exists():
-        pytest.skip("examples/paper.toml not present")
     from lurie_cert.io import load_problem
 
     a, b = paper.paper_problem(), load_problem(toml)

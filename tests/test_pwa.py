@@ -129,7 +129,7 @@ def test_relu_network_pieces_are_exact(tmp_path):
 
 
 def _onnx_clip(path, E, lo, hi):
-    onnx = pytest.importorskip("onnx")
+    import onnx  # the 'export' extra, installed by 'test'
     from onnx import TensorProto, helper, numpy_helper
 
     W0, b0, W1, b1 = _clip_relu(E, lo, hi)
@@ -156,7 +156,7 @@ def test_onnx_equals_npz(tmp_path):
 
 
 def test_onnx_unsupported_operator_is_named(tmp_path):
-    onnx = pytest.importorskip("onnx")
+    import onnx  # the 'export' extra, installed by 'test'
     from onnx import TensorProto, helper
 
     graph = helper.make_graph([helper.make_node("Sigmoid", ["x"], ["u"])], "g",

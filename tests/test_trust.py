@@ -417,7 +417,7 @@ def test_c_export_stays_inside_the_input_bounds(genuine, states, tmp_path):
 
 
 def test_onnx_export_stays_inside_the_input_bounds(genuine, states, tmp_path):
-    ort = pytest.importorskip("onnxruntime")  # the 'export' extra (in 'test')
+    import onnxruntime as ort  # the 'export' extra, installed by 'test'
     out = tmp_path / "net.onnx"
     code, data, _, _ = cli(["export", genuine[0], "--format", "onnx", "--out", out, "--json"])
     assert code == 0 and data["status"] == "ok"

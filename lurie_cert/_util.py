@@ -2,6 +2,7 @@
 
 * :func:`readonly` freezes arrays held by result objects;
 * :func:`check_shape` raises the one error style for a wrong shape;
+* :func:`check_choice` validates a string option by name (a typo raises);
 * :func:`jsonable` turns results into strict JSON data, with one
   convention: arrays become nested lists, NaN becomes ``None`` (no value),
   and infinities become the strings ``"inf"`` and ``"-inf"`` (an infinite
@@ -14,7 +15,7 @@ import math
 
 import numpy as np
 
-from .errors import DimensionError
+from .errors import DimensionError, InputError
 
 __all__: list[str] = []
 
@@ -31,6 +32,20 @@ def check_shape(arr, shape, name):
     """Raise :class:`DimensionError` naming ``name`` unless ``arr`` has ``shape``."""
     if np.shape(arr) != tuple(shape):
         raise DimensionError(f"{name} must have shape {tuple(shape)}, found {np.shape(arr)}")
+
+
+def check_choice(name: str, value, allowed) -> str:
+    """Return ``value`` if it is one of the strings ``allowed``, else raise naming them.
+
+    Raises :class:`~lurie_cert.errors.InputError` (a ``ValueError``) of the
+    form ``which must be one of 'first', 'sequence', found 'frist'``, so that
+    a typo in an option never passes silently (cvxpy's solver options do the
+    same).
+    """
+    allowed = tuple(allowed)
+    if not (isinstance(value, str) and value in allowed):
+        raise InputError(f"{name} must be one of {', '.join(repr(a) for a in allowed)}, found {value!r}")
+    return value
 
 
 def jsonable(obj):

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._util import check_choice
 from .errors import InputError
 
 __all__ = [
@@ -38,7 +39,10 @@ __all__ = [
     "box_vertices",
     "fixed_point_bound",
     "fixed_point_depth",
+    "WHICH",
 ]
+
+WHICH = ("first", "sequence")  # the ``which=`` of the bounds: the first move, or the whole input sequence
 
 
 def _sqrtm_psd(P):
@@ -156,6 +160,7 @@ def apriori_depth(net, K, P, rate, vertices, tol, *, which="first", step_bound=N
         P-norm of the change of the layer map between consecutive states,
         ``||(I-K) Zx (x+ - x)||_P``.  When given, ``warm_depth`` is computed.
     """
+    check_choice("which", which, WHICH)
     if not (0 < rate < 1):
         raise InputError(f"a depth bound needs a certified rate in (0, 1), found {rate}")
     if not (tol > 0 and np.isfinite(tol)):
@@ -187,6 +192,7 @@ def apriori_depth(net, K, P, rate, vertices, tol, *, which="first", step_bound=N
 
 def aposteriori_bound(net, P, rate, V_last, V_prev, *, which="first"):
     """Per-state bound on the control error from the last two iterates."""
+    check_choice("which", which, WHICH)
     R = _sqrtm_psd(P)
     step = np.linalg.norm((np.atleast_2d(V_last) - np.atleast_2d(V_prev)) @ R, axis=1)
     rows = slice(0, net.m) if which == "first" else slice(None)

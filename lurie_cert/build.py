@@ -26,12 +26,15 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ._util import check_choice
 from .bounds import apriori_depth, box_vertices
 from .errors import InputError, NotCertifiable
 from .netfile import BuiltNetwork, PolishSchedule
-from .network import implicit_network, obstruction
+from .network import FORMULATIONS, SCALINGS, implicit_network, obstruction
 
-__all__ = ["build_network", "synthesize_network", "BuildResult", "NetworkSynthesis", "SCHEDULES"]
+__all__ = ["build_network", "synthesize_network", "BuildResult", "NetworkSynthesis", "SCHEDULES", "STRUCTURES"]
+
+STRUCTURES = ("full", "diagonal", "scalar")  # the gains ``structure=`` allows
 
 # Polish schedules tried on the samples: (first layer, every, active-set steps).  Every
 # candidate is measured with the first; the best three with all of them.
@@ -86,8 +89,11 @@ def synthesize_network(problem, *, formulation="merged", scaling="auto", structu
     :class:`NotCertifiable` where no certificate can exist.  Returns a
     :class:`NetworkSynthesis`; the synthesis may be uncertified.
     """
+    from .multipliers import Multiplier
     from .synthesize import synthesize_gain
 
+    _check_options(formulation, scaling, structure)
+    Multiplier.from_options(multiplier, fir_order)  # the one validation of multiplier= and fir_order=
     names = ["jacobi", "auto"] if scaling == "auto" else [scaling]
     best = None
     for name in names:
@@ -175,6 +181,13 @@ class BuildResult:
                             f"{sf['violation_bound']:.3g} (certified); the soft first move differs from the hard "
                             f"MPC's by {sf['first_move_soft_vs_hard_max']:.3g} at most on the samples (measured)")
         return "\n".join(lines)
+
+
+def _check_options(formulation, scaling, structure):
+    """Validate the string options of :func:`build_network` and :func:`synthesize_network` by name."""
+    check_choice("formulation", formulation, FORMULATIONS)
+    check_choice("scaling", scaling, SCALINGS)
+    check_choice("structure", structure, STRUCTURES)
 
 
 def _candidates(problem, formulation, scaling, structure):
@@ -384,6 +397,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     from .network import layer_map
     from .polish import ActiveSetCache, unit_pattern
 
+    _check_options(formulation, scaling, structure)
     say = progress or (lambda s: None)
     box_lo = np.asarray(box_lo, float).reshape(-1)
     box_hi = np.asarray(box_hi, float).reshape(-1)

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._util import check_choice
 from .errors import InputError
 from .exact import fixed_point
 from .network import as_gain, implicit_network, obstruction
@@ -133,6 +134,7 @@ def _gain(gain, p):
 
 #: ``scaling="auto"`` of certify_network: the candidates, by resolved name.
 #: K = 0 and K = k I certify best with the arithmetic centring (docs/design-notes.md §4).
+_SOLVERS = ("auto", "clarabel", "scs")  # the ``solver=`` values of lurie_cert.certify.certify_rate
 _AUTO = (("jacobi", "jacobi", "arithmetic"), ("min-condition (arithmetic)", "auto", "arithmetic"))
 
 
@@ -188,7 +190,14 @@ def certify_network(problem, *, gain=None, multiplier="circle", fir_order=1,
     NetworkCertificate
     """
     from .certify import certify_rate, vertex_lower_bound
+    from .multipliers import Multiplier
+    from .network import FORMULATIONS, SCALINGS
 
+    Multiplier.from_options(multiplier, fir_order)  # the one validation of multiplier= and fir_order=
+    check_choice("solver", solver, _SOLVERS)
+    check_choice("formulation", formulation, FORMULATIONS)
+    if isinstance(scaling, str):
+        check_choice("scaling", scaling, SCALINGS)
     best = None
     for net, K in _candidates(problem, formulation, scaling, gain):
         label = net.scaling
@@ -260,6 +269,7 @@ def regional_certificate(problem, net, K, obs, *, solver="auto", states=None, sa
     (formulation, scaling and its vector) they hold for.  ``time_budget``
     (seconds) stops the search over active sets and reports the coverage.
     """
+    check_choice("solver", solver, _SOLVERS)
     import time
 
     from .certify import certify_rate

@@ -50,6 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from .bounds import _sqrtm_psd, input_error_gains
+from ._util import check_choice
 from .errors import InputError
 
 __all__ = ["BatchResult", "evaluate_batch", "kernel_status", "float32_error_effect", "BACKENDS"]
@@ -231,8 +232,7 @@ def _iv(built, X, tol, dtype, backend):
     dtype = np.dtype(dtype)
     if dtype not in (np.float64, np.float32):
         raise InputError(f"dtype must be float64 or float32, found {dtype}")
-    if backend not in BACKENDS:
-        raise InputError(f"backend must be one of {', '.join(BACKENDS)}, found {backend!r}")
+    check_choice("backend", backend, BACKENDS)
     return X, tol, dtype
 
 

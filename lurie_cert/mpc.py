@@ -22,11 +22,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._util import check_choice
 from ._util import check_shape as _check_shape
 from ._util import readonly as _readonly
 from .errors import DimensionError, InputError
 
-__all__ = ["MPCProblem", "QP", "condense", "as_qp"]
+__all__ = ["MPCProblem", "QP", "condense", "as_qp", "DISCRETISATIONS"]
+
+# ``from_statespace(method=)``: the methods of ``control.sample_system`` that need no
+# further parameter ('gbt' needs alpha).
+DISCRETISATIONS = ("zoh", "foh", "impulse", "tustin", "bilinear", "euler", "backward_diff")
 
 
 # --------------------------------------------------------------------------
@@ -283,6 +288,7 @@ class MPCProblem:
         if not isinstance(sys, control.StateSpace):
             raise InputError(f"expected a python-control StateSpace or TransferFunction, found {type(sys).__name__}")
         if not control.isdtime(sys, strict=True):
+            check_choice("method", method, DISCRETISATIONS)
             if dt is None:
                 raise InputError("the system is continuous-time; give dt (the sampling time) to discretise it, "
                                  "e.g. from_statespace(sys, Q, R, N=10, dt=0.05, method='zoh')")

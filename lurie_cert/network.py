@@ -28,6 +28,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ._util import check_choice
 from .errors import DimensionError, InputError
 from .mpc import as_qp
 
@@ -42,12 +43,14 @@ __all__ = [
     "UnrolledResult",
     "FORMULATIONS",
     "SCALINGS",
+    "CENTRINGS",
     "Obstruction",
     "obstruction",
 ]
 
 FORMULATIONS = ("paper", "merged")
 SCALINGS = ("none", "jacobi", "auto")
+CENTRINGS = ("arithmetic", "geometric")
 
 
 @dataclass(frozen=True)
@@ -181,8 +184,10 @@ def implicit_network(problem, *, formulation="merged", scaling="jacobi", centrin
         How ``"auto"`` centres the spectrum (see :func:`scaling_vector`):
         arithmetic is best for K = 0, geometric for the optimal gain.
     """
-    if formulation not in FORMULATIONS:
-        raise InputError(f"formulation must be one of {', '.join(FORMULATIONS)}, found {formulation!r}")
+    check_choice("formulation", formulation, FORMULATIONS)
+    check_choice("centring", centring, CENTRINGS)
+    if isinstance(scaling, str):
+        check_choice("scaling", scaling, SCALINGS)
     qp = as_qp(problem)
     H = np.asarray(qp.H)
     G = np.asarray(qp.G)
@@ -230,8 +235,6 @@ def implicit_network(problem, *, formulation="merged", scaling="jacobi", centrin
         lo0=lo0, lox=lox, hi0=hi0, hix=hix, Wf=-Hinv @ g.T, Yf=Yf, m=qp.m,
         scale=np.ones(p), scaling="none", units=tuple(units), labels=labels, qp=qp)
     if isinstance(scaling, str):
-        if scaling not in SCALINGS:
-            raise InputError(f"scaling must be one of {', '.join(SCALINGS)}, found {scaling!r}")
         if scaling == "none":
             return net
         return net.with_scale(scaling_vector(net.M, scaling, centring=centring), scaling)
@@ -253,17 +256,15 @@ def scaling_vector(M, method, *, centring="arithmetic"):
       ``max |1 - μ|/(1 + μ)`` of the optimal gain (:mod:`lurie_cert.spectral`),
       giving ``(√c - 1)/(√c + 1)`` for condition number c.
     """
+    check_choice("method", method, ("jacobi", "auto"))
+    check_choice("centring", centring, CENTRINGS)
     M = np.asarray(M, dtype=float)
     d = np.diag(M)
     if np.any(d <= 1e-14 * max(1.0, np.abs(M).max())):
         raise InputError("a unit has a zero row (g H^-1 g' has a zero diagonal entry)")
-    if centring not in ("arithmetic", "geometric"):
-        raise InputError(f"centring must be 'arithmetic' or 'geometric', found {centring!r}")
     jac = 1.0 / np.sqrt(d)
     if method == "jacobi":
         return jac
-    if method != "auto":
-        raise InputError(f"unknown scaling {method!r}")
 
     def spectrum(s):
         return np.linalg.eigvalsh(s[:, None] * M * s[None, :])

@@ -32,8 +32,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _qp
+from ._util import check_choice
 
-__all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns"]
+__all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns", "SINGULAR"]
+
+# ``singular=``: dependent active rows solved by least squares, or the state marked wrong
+SINGULAR = ("lstsq", "fail")
 
 
 def _forward(L, R):
@@ -502,6 +506,7 @@ class Polisher:
         by ``16 γ (1 + |t| + |ζ|)`` so that the point is strictly feasible.
 
         """
+        check_choice("singular", singular, SINGULAR)
         net = self.net
         X = np.atleast_2d(X)
         pattern = np.atleast_2d(pattern).copy()
@@ -544,6 +549,7 @@ class Polisher:
         the best point).  Returns a :class:`PolishResult`; states never
         certified keep ``bound = inf``.
         """
+        check_choice("singular", singular, SINGULAR)
         net = self.net
         X = np.atleast_2d(X)
         lo, hi = net.thresholds(X)

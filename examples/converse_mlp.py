@@ -22,6 +22,7 @@ Run::
 
     python examples/converse_mlp.py                  # 20 000 samples over [-200, 200]^2 (a few minutes)
     python examples/converse_mlp.py --samples 4000   # quicker
+    python examples/converse_mlp.py --quick          # a smoke run (~10 s; also LURIE_CERT_QUICK=1)
 
 What theory says: the MLP is not an MPC law (its thousands of activation
 pieces are not the MPC's), so its error against the MPC acts as noise.  The
@@ -33,6 +34,7 @@ the MLP itself.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -100,7 +102,8 @@ def canonical(mdl, Q, R, P):
     return Q / c, R / c, P / c
 
 
-def run(*, samples=20000, box=200.0, seed=0, out=None, network_samples=400, fresh=2000, verbose=True):
+def run(*, samples=20000, box=200.0, seed=0, out=None, network_samples=400, fresh=2000, verbose=True,
+        epochs=(200, 100, 100, 60)):
     """Train, export, recover; returns a dict of the measured numbers."""
     say = print if verbose else (lambda *a, **k: None)
     pr = seed_problem()
@@ -109,7 +112,7 @@ def run(*, samples=20000, box=200.0, seed=0, out=None, network_samples=400, fres
     X = rng.uniform(-box, box, (samples, 2))
     U = np.asarray(solve_exact(pr, X).u)[:, :1]
     t0 = time.time()
-    Ws, bs, iters = train_mlp(X, U, seed=seed)
+    Ws, bs, iters = train_mlp(X, U, seed=seed, epochs=epochs)
     t_train = time.time() - t0
     out = Path(out) if out is not None else Path("converse_mlp.npz")
     export_npz(out, Ws, bs)
@@ -152,8 +155,16 @@ def main(argv=None):
     p.add_argument("--box", type=float, default=200.0, help="states in [-box, box]^2 (default 200)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="converse_mlp.npz", help="network file to write (default converse_mlp.npz)")
+    p.add_argument("--quick", action="store_true",
+                   help="a smoke run: 1000 samples, a tenth of the epochs, 60 recovery states "
+                        "(also when the environment variable LURIE_CERT_QUICK is set); the numbers are then "
+                        "a check that it runs, not a measurement")
     args = p.parse_args(argv)
-    run(samples=args.samples, box=args.box, seed=args.seed, out=args.out)
+    if args.quick or os.environ.get("LURIE_CERT_QUICK"):
+        run(samples=min(args.samples, 1000), box=args.box, seed=args.seed, out=args.out, network_samples=60,
+            fresh=500, epochs=(20, 10, 10, 6))
+    else:
+        run(samples=args.samples, box=args.box, seed=args.seed, out=args.out)
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
 """``lurie-cert example paper``: the seed paper's example end to end."""
 
+import os
 from pathlib import Path
 
 from ..errors import InputError
@@ -10,7 +11,9 @@ def register(sub):
     p = sub.add_parser("example", help="run a worked example end to end and write its report",
                        description="Run the seed paper's numerical example end to end (condense, exact "
                                    "network, unrolled networks, certificates, certified depth) and write "
-                                   "the reproduction report with its figures.")
+                                   "the reproduction report with its figures. With the environment variable "
+                                   "LURIE_CERT_QUICK set (the test suite sets it), grids and samples are "
+                                   "reduced and the report says so.")
     p.add_argument("name", choices=("paper",), help="which example")
     p.add_argument("--out", default="reports", metavar="DIR", help="output directory (default: reports)")
     p.add_argument("--json", action="store_true", help="machine-readable summary on stdout")
@@ -45,7 +48,8 @@ def run(args):
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out}: exists and is not a directory")
-    summary = run_report(out)
+    # LURIE_CERT_QUICK: the suite runs the README's commands; the report marks quick mode itself.
+    summary = run_report(out, quick=bool(os.environ.get("LURIE_CERT_QUICK")))
     text = summary.pop("text", "")
     ok = summary.get("certified", True)
     summary.setdefault("status", "ok" if ok else "not_certified")

@@ -5,6 +5,8 @@ Run:  python examples/quickstart.py
 Prints each computed quantity beside what theory says it must be.
 """
 
+from pathlib import Path
+
 import numpy as np
 
 from lurie_cert import fixed_point, implicit_network, solve_exact, unroll
@@ -14,7 +16,7 @@ from lurie_cert.io import load_problem
 from lurie_cert.lurie import LurieSystem
 from lurie_cert.network import obstruction
 
-problem = load_problem("examples/paper.toml")
+problem = load_problem(Path(__file__).resolve().parent / "paper.toml")  # runs from any directory
 
 # 1. The paper's network (one ReLU per row) has D v = v for the two sides of
 #    each bound: no certificate over the slope class can exist.
@@ -34,11 +36,12 @@ V, U, _ = fixed_point(net, X)
 print("exact first moves:", U[:, 0], "  unrolled, 60 layers:", unroll(net, X, depth=60).first_move[:, 0])
 
 # 4. A certified network for |u0 - u0*| <= 1e-6 over [-200, 200]^2.
-built, syn, bound = build_network(problem, tol=1e-6, box_lo=[-200, -200], box_hi=[200, 200])
+result = build_network(problem, tol=1e-6, box_lo=[-200, -200], box_hi=[200, 200])
+built = result.built
 rng = np.random.default_rng(0)
 Xs = rng.uniform(-200, 200, size=(2000, 2))
 Un, rep = built.evaluate(Xs)
 err = np.abs(Un[:, 0] - solve_exact(problem, Xs).first_move[:, 0]).max()
-print(f"built: rate {built.rate:.4f} (lower bound {syn.lower_bound:.4f}), certified depth {built.depth}, "
+print(f"built: rate {built.rate:.4f} (lower bound {result.chosen['lower_bound']:.4f}), certified depth {built.depth}, "
       f"error bound {built.error_bound:.2e}; measured max error on 2000 states {err:.2e} "
       f"(must be <= 1e-6); layers used: mean {rep.layers.mean():.1f}, max {rep.layers.max()}")

@@ -8,6 +8,8 @@ from ..netfile import save_network
 from . import Outcome
 from ._common import add_json, add_soft, parse_box, progress_printer
 
+__all__ = ["register", "run"]
+
 
 def register(sub):
     p = sub.add_parser("build", help="build a certified network for a tolerance over a box of states",

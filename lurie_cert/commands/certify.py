@@ -8,6 +8,8 @@ from ..verify import SCHEMA
 from . import Outcome
 from ._common import add_json, add_soft, soft_problem, gain_option, gain_value, progress_printer
 
+__all__ = ["register", "run", "add_certificate_options"]
+
 
 def add_certificate_options(p, *, gain=True):
     if gain:

@@ -5,6 +5,8 @@ from ..mpc import as_qp
 from . import Outcome
 from ._common import add_json, fmt_matrix
 
+__all__ = ["register", "run"]
+
 
 def register(sub):
     p = sub.add_parser("condense", help="condense an MPC problem into its QP (H, F, G, S_u, w)",

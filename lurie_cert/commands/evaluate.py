@@ -8,6 +8,8 @@ from ..network import implicit_network, unroll
 from . import Outcome
 from ._common import add_json, parse_gain
 
+__all__ = ["register", "run", "first_move_box"]
+
 
 def register(sub):
     p = sub.add_parser(

@@ -6,6 +6,8 @@ from pathlib import Path
 from ..errors import InputError
 from . import Outcome
 
+__all__ = ["register", "run", "REPORTS_DIR", "load_report_module"]
+
 
 def register(sub):
     p = sub.add_parser("example", help="run a worked example end to end and write its report",

@@ -4,6 +4,8 @@ from ..errors import InputError
 from . import Outcome
 from ._common import add_json
 
+__all__ = ["register", "run"]
+
 
 def register(sub):
     p = sub.add_parser(

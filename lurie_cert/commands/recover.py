@@ -10,6 +10,8 @@ from ..errors import DimensionError, InputError
 from . import Outcome
 from ._common import add_json, parse_box
 
+__all__ = ["register", "run", "load_samples", "load_any_network"]
+
 
 def register(sub):
     p = sub.add_parser(

@@ -7,6 +7,8 @@ from ..io import load_problem
 from . import Outcome
 from ._common import add_json, add_soft, soft_problem, progress_printer
 
+__all__ = ["register", "run"]
+
 def register(sub):
     p = sub.add_parser("synthesize", help="synthesise the fastest certified unrolling gain K",
                        description="Synthesise the unrolling gain K with the fastest certified rate "

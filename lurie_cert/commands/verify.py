@@ -3,6 +3,8 @@
 from . import Outcome
 from ._common import add_json
 
+__all__ = ["register", "run"]
+
 
 def register(sub):
     p = sub.add_parser(

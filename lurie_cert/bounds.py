@@ -132,7 +132,15 @@ class DepthBound:
     gains: np.ndarray
     which: str
 
-    def to_json(self):
+    def summary(self) -> str:
+        what = "first move" if self.which == "first" else "input sequence"
+        line = (f"a priori depth {self.depth} layers from a cold start: error in the {what} <= "
+                f"{self.error_bound:.3g} <= tol {self.tol:g} (rate {self.rate:.6g})")
+        if self.warm_depth is not None:
+            line += f"; {self.warm_depth} layers when warm-started"
+        return line
+
+    def to_json(self) -> dict:
         return {
             "depth": self.depth,
             "warm_depth": self.warm_depth,

@@ -55,7 +55,7 @@ class NetworkCertificate:
     net: object | None = field(default=None, repr=False, compare=False)
     problem: object | None = field(default=None, repr=False, compare=False)
 
-    def to_json(self):
+    def to_json(self) -> dict:
         """The certificate document (schema ``lurie-cert-certificate/1``, :mod:`lurie_cert.verify`).
 
         Besides the claim (rate, Lyapunov matrix, multiplier coefficients),
@@ -87,7 +87,7 @@ class NetworkCertificate:
         out.update({k: v for k, v in self.extra.items() if k not in out})
         return out
 
-    def summary(self):
+    def summary(self) -> str:
         head = (f"network: {self.formulation} formulation, {self.gain.shape[0]} units, "
                 f"{self.scaling} scaling")
         if self.extra.get("gain_note"):

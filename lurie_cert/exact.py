@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _qp
+from ._util import jsonable
 from .errors import DimensionError, InfeasibleStateError, InputError, SolverFailure
 from .mpc import as_qp
 
@@ -48,10 +49,27 @@ class ExactSolution:
     kkt_residual: np.ndarray
 
     @property
-    def first_move(self):
+    def first_move(self) -> np.ndarray:
         return self.u[:, : self._m]
 
     _m: int = 1
+
+    def summary(self) -> str:
+        """One line: how many states were solved, and the worst KKT residual accepted."""
+        s, ok = len(self.feasible), int(np.sum(self.feasible))
+        worst = float(np.max(self.kkt_residual[self.feasible])) if ok else float("nan")
+        line = f"exact MPC at {s} states: {ok} feasible"
+        if ok:
+            line += f", worst relative KKT residual {worst:.2e}"
+        if ok < s:
+            first = next(r for r, f in zip(self.reason, self.feasible) if not f)
+            line += f"; {s - ok} infeasible (first: {first})"
+        return line
+
+    def to_json(self) -> dict:
+        """Strict-JSON data (NaN as null): u, first_move, lam, feasible, reason, kkt_residual."""
+        return jsonable({"u": self.u, "first_move": self.first_move, "lam": self.lam, "feasible": self.feasible,
+                         "reason": list(self.reason), "kkt_residual": self.kkt_residual})
 
 
 def _network_guess(qp, X, rows, B, U, LAM, res_all, idx, hscale):

@@ -50,7 +50,7 @@ from pathlib import Path
 import numpy as np
 
 from .bounds import _sqrtm_psd, input_error_gains
-from ._util import check_choice
+from ._util import check_choice, jsonable
 from .errors import InputError
 
 __all__ = ["BatchResult", "evaluate_batch", "kernel_status", "float32_error_effect", "BACKENDS"]
@@ -85,9 +85,22 @@ class BatchResult:
     backend: str
     dtype: str
 
-    def uncertified(self, tol):
+    def uncertified(self, tol) -> np.ndarray:
         """States whose bound is above ``tol``."""
         return ~(self.bound <= tol)
+
+    def summary(self) -> str:
+        s = self.U.shape[0]
+        worst = float(np.max(self.bound)) if s else float("nan")
+        return (f"{s} states ({self.backend}, {self.dtype}): {float(np.mean(self.layers)) if s else 0:.2f} layers "
+                f"on average, {int(np.max(self.layers)) if s else 0} at most; worst certified bound {worst:.3g}; "
+                f"{int(np.sum(~self.inside))} outside the certified region, {int(np.sum(self.polished))} polished")
+
+    def to_json(self) -> dict:
+        """Strict-JSON data (an infinite bound is "inf")."""
+        return jsonable({"U": self.U, "layers": self.layers, "bound": self.bound, "inside": self.inside,
+                         "polished": self.polished, "solves": self.solves, "backend": self.backend,
+                         "dtype": self.dtype})
 
 
 # --------------------------------------------------------------------------

@@ -454,7 +454,7 @@ class LurieSystem:
             out[k + 1] = x
         return out
 
-    def to_json(self):
+    def to_json(self) -> dict:
         """Plain-dict form (lists, JSON-safe)."""
         return {"A": self.A.tolist(), "B": self.B.tolist(), "C": self.C.tolist(),
                 "D": self.D.tolist(), "slope": list(self.slope), "name": self.name}

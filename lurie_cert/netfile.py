@@ -92,7 +92,7 @@ class PolishSchedule:
     every: int = 1
     steps: int = 4
 
-    def to_json(self):
+    def to_json(self) -> dict:
         return {"first": self.first, "every": self.every, "steps": self.steps}
 
 

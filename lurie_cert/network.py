@@ -28,7 +28,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ._util import check_choice
+from ._util import check_choice, jsonable
 from .errors import DimensionError, InputError
 from .mpc import as_qp
 
@@ -409,9 +409,22 @@ class UnrolledResult:
     m: int = 1
 
     @property
-    def first_move(self):
+    def first_move(self) -> np.ndarray:
         """The first control move ``u[:, :m]`` of each state."""
         return self.u[:, : self.m]
+
+    def summary(self) -> str:
+        """One line: the batch and, when recorded, the last layer's fixed-point residual."""
+        line = f"unrolled network at {self.u.shape[0]} states ({self.V.shape[1]} units)"
+        if self.residuals is not None:
+            line += (f", {self.residuals.shape[0] - 1} layers; last fixed-point residual "
+                     f"{float(np.max(self.residuals[-1])):.3g} (max over states)")
+        return line
+
+    def to_json(self) -> dict:
+        """Strict-JSON data: u, first_move, V and the residuals (null when not recorded)."""
+        return jsonable({"u": self.u, "first_move": self.first_move, "V": self.V, "residuals": self.residuals,
+                         "m": self.m})
 
 
 class LayerMap:
@@ -511,7 +524,10 @@ class Obstruction:
     unit_eigenvalues: int
     groups: tuple  # tuples of unit labels involved
 
-    def to_json(self):
+    def summary(self) -> str:
+        return self.reason  # already says that no certificate can exist, and why
+
+    def to_json(self) -> dict:
         return {"reason": self.reason, "unit_eigenvalues": self.unit_eigenvalues,
                 "groups": [list(g) for g in self.groups]}
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _qp
-from ._util import check_choice
+from ._util import check_choice, jsonable
 
 __all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns", "SINGULAR"]
 
@@ -85,6 +85,15 @@ class PolishResult:
     bound: np.ndarray
     sigma: np.ndarray
     steps: np.ndarray
+
+    def summary(self) -> str:
+        s = len(self.bound)
+        ok = int(np.sum(np.isfinite(self.bound)))
+        return f"polish of {s} states: {ok} certified, {int(np.sum(self.steps))} active-set solves"
+
+    def to_json(self) -> dict:
+        """Strict-JSON data (NaN as null, an infinite bound as "inf")."""
+        return jsonable({"U": self.U, "bound": self.bound, "sigma": self.sigma, "steps": self.steps})
 
 
 _FNV_OFFSET, _FNV_PRIME, _MASK = 14695981039346656037, 1099511628211, (1 << 64) - 1

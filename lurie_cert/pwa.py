@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _qp
+from ._util import jsonable
 from ._util import readonly as _readonly
 from .errors import DimensionError, InputError
 
@@ -92,7 +93,7 @@ class Piece:
     def __call__(self, X):
         return np.atleast_2d(X) @ self.E.T + self.e
 
-    def to_json(self):
+    def to_json(self) -> dict:
         return {"E": self.E.tolist(), "e": self.e.tolist(), "kind": self.kind,
                 "saturation": list(self.saturation), "count": int(self.count),
                 "residual": float(self.residual)}
@@ -182,7 +183,13 @@ class PWALaw:
             out[sel] = p(X[sel])
         return out
 
-    def summary(self):
+    def to_json(self) -> dict:
+        """The pieces, their kinds and the bounds (the samples are left out: they are the input)."""
+        return jsonable({"source": self.source, "pieces": [p.to_json() for p in self.pieces], "kinds": self.kinds(),
+                         "samples": int(self.X.shape[0]), "unassigned": self.unassigned, "u_min": self.u_min,
+                         "u_max": self.u_max, "notes": list(self.notes)})
+
+    def summary(self) -> str:
         k = self.kinds()
         parts = [f"{len(self.pieces)} pieces from {self.X.shape[0]} {self.source} samples: "
                  + ", ".join(f"{v} {name}" for name, v in k.items() if v)]

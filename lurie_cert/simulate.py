@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._util import jsonable
 from .errors import DimensionError
 from .network import unroll
 
@@ -27,6 +28,14 @@ class ClosedLoop:
     x: np.ndarray
     u: np.ndarray
     residuals: list | None = None
+
+    def summary(self) -> str:
+        return (f"closed loop, {self.u.shape[0]} steps from x0 = {np.asarray(self.x[0]).tolist()}: "
+                f"final |x|_inf {float(np.max(np.abs(self.x[-1]))):.3g}, max |u|_inf "
+                f"{float(np.max(np.abs(self.u))) if self.u.size else 0.0:.3g}")
+
+    def to_json(self) -> dict:
+        return jsonable({"x": self.x, "u": self.u, "residuals": self.residuals})
 
 
 def _plant(problem):

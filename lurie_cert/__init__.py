@@ -4,7 +4,7 @@ from . import errors as _errors
 from .errors import *  # noqa: F401,F403
 from .mpc import MPCProblem, QP, condense, as_qp
 from .exact import ExactSolution, fixed_point, solve_exact
-from .network import ImplicitNetwork, implicit_network, scaling_vector, as_gain, unroll, UnrolledResult
+from .network import ImplicitNetwork, implicit_network, scaling_vector, as_gain, unroll, UnrolledResult, Obstruction
 
 
 # The rest of the API loads on first use (PEP 562): the certificate tools pull
@@ -24,11 +24,15 @@ _LAZY = {
     "PWALaw": "pwa", "pwa_from_samples": "pwa", "pwa_from_mpc": "pwa", "pwa_from_network": "pwa",
     "Verification": "verify", "verify_file": "verify", "verify_certificate": "verify",
     "GainFile": "gainfile", "load_gain": "gainfile", "save_gain": "gainfile", "qp_fingerprint": "gainfile",
+    # result objects (each with summary() and to_json()) and the functions that return them
+    "BuildResult": "build", "NetworkSynthesis": "build", "synthesize_network": "build",
+    "EvaluationReport": "netfile", "DepthBound": "bounds", "BatchResult": "fasteval", "evaluate_batch": "fasteval",
+    "PolishResult": "polish", "ClosedLoop": "simulate",
 }
 
 
 __all__ = [*_errors.__all__, "MPCProblem", "QP", "condense", "as_qp", "ExactSolution", "solve_exact", "fixed_point", "ImplicitNetwork",
-           "implicit_network", "scaling_vector", "as_gain", "unroll", "UnrolledResult", *_LAZY]
+           "implicit_network", "scaling_vector", "as_gain", "unroll", "UnrolledResult", "Obstruction", *_LAZY]
 
 
 def __getattr__(name):

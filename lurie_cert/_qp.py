@@ -32,7 +32,7 @@ KKT_TOL = 1e-9  # relative KKT residual accepted as "exact" (rounding of the dat
 EPS = np.finfo(float).eps
 
 
-def kkt_solve(H: np.ndarray, GA: np.ndarray, rhs_u: np.ndarray, rhs_b: np.ndarray):
+def kkt_solve(H: np.ndarray, GA: np.ndarray, rhs_u: np.ndarray, rhs_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Solve ``[H GA'; GA 0] [u; λ_A] = [rhs_u; rhs_b]`` for every column.
 
     ``rhs_u`` is (nu, s) and ``rhs_b`` (k, s).  Dependent active rows make
@@ -51,7 +51,7 @@ def kkt_solve(H: np.ndarray, GA: np.ndarray, rhs_u: np.ndarray, rhs_b: np.ndarra
     return sol[:nu], sol[nu:]
 
 
-def solve_or_lstsq(A, rhs, *, check_rank=False):
+def solve_or_lstsq(A, rhs, *, check_rank=False) -> np.ndarray:
     """``A^-1 rhs``, or the least-norm least-squares solution where ``A`` is singular.
 
     ``check_rank`` tests the numerical rank first (an SVD), for callers that
@@ -68,7 +68,7 @@ def solve_or_lstsq(A, rhs, *, check_rank=False):
     return np.linalg.lstsq(A, rhs, rcond=None)[0]
 
 
-def active_law(H, F, GA, SA, wA):
+def active_law(H, F, GA, SA, wA) -> tuple:
     """Exact affine law on one active set: ``u = Ux x + U0``, ``λ_A = Lx x + L0``.
 
     From ``H u + F x + GA'λ_A = 0`` and ``GA u = SA x + wA``.
@@ -81,7 +81,7 @@ def active_law(H, F, GA, SA, wA):
     return u[:, :n], u[:, n], lam[:, :n], lam[:, n]
 
 
-def kkt_residual(H, Fx, G, B, U, LAM, *, hscale=None):
+def kkt_residual(H, Fx, G, B, U, LAM, *, hscale=None) -> np.ndarray:
     """Worst relative KKT residual of each state's ``(u, λ)``.
 
     Rows are states: ``Fx`` (s, nu), ``B`` (s, c), ``U`` (s, nu), ``LAM``
@@ -102,7 +102,7 @@ def kkt_residual(H, Fx, G, B, U, LAM, *, hscale=None):
     return np.maximum.reduce([stat, primal, dual, comp])
 
 
-def solve_on_active(H, f, G, b, active):
+def solve_on_active(H, f, G, b, active) -> tuple[np.ndarray, np.ndarray]:
     """``(u, λ)`` of one state with the rows ``active`` held as equalities (λ full length)."""
     active = np.asarray(active, dtype=int)
     u, lamA = kkt_solve(H, G[active], -f[:, None], b[active][:, None])
@@ -111,7 +111,7 @@ def solve_on_active(H, f, G, b, active):
     return u[:, 0], lam
 
 
-def correct_active_set(H, f, G, b, active, *, tol=KKT_TOL, max_steps=None):
+def correct_active_set(H, f, G, b, active, *, tol=KKT_TOL, max_steps=None) -> tuple:
     """Primal-dual active-set correction of one state from a guessed active set.
 
     Solves the KKT system of the guess; while the point is not a KKT point
@@ -144,7 +144,7 @@ def correct_active_set(H, f, G, b, active, *, tol=KKT_TOL, max_steps=None):
     return best
 
 
-def interior_point(H, f, G, b):
+def interior_point(H, f, G, b) -> tuple:
     """One Clarabel solve of the QP; returns ``(status, u, λ)`` (``u``, ``λ`` None on failure).
 
     Used only as a first guess of the active set: the caller verifies the

@@ -20,7 +20,7 @@ from .errors import DimensionError, InputError
 __all__: list[str] = []
 
 
-def readonly(*arrays):
+def readonly(*arrays) -> np.ndarray | tuple:
     """Make every numpy array among ``arrays`` read-only (others are left alone)."""
     for a in arrays:
         if isinstance(a, np.ndarray):
@@ -28,7 +28,7 @@ def readonly(*arrays):
     return arrays[0] if len(arrays) == 1 else arrays
 
 
-def check_shape(arr, shape, name):
+def check_shape(arr, shape, name) -> None:
     """Raise :class:`DimensionError` naming ``name`` unless ``arr`` has ``shape``."""
     if np.shape(arr) != tuple(shape):
         raise DimensionError(f"{name} must have shape {tuple(shape)}, found {np.shape(arr)}")
@@ -48,7 +48,7 @@ def check_choice(name: str, value, allowed) -> str:
     return value
 
 
-def jsonable(obj):
+def jsonable(obj) -> object:
     """Strict-JSON data from results: lists for arrays, None for NaN, "inf"/"-inf" for infinities."""
     if isinstance(obj, dict):
         return {str(k): jsonable(v) for k, v in obj.items()}

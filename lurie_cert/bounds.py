@@ -50,14 +50,14 @@ def _sqrtm_psd(P):
     return (U * np.sqrt(np.maximum(ev, 0))) @ U.T
 
 
-def input_error_gains(Wf, P):
+def input_error_gains(Wf, P) -> np.ndarray:
     """Per-input gain ``c_k`` with ``|Δu_k| <= c_k ||Δv||_P``."""
     Pinv_abs = np.abs(np.linalg.inv(P))
     W = np.abs(np.asarray(Wf))
     return np.sqrt(np.einsum("ki,ij,kj->k", W, Pinv_abs, W))
 
 
-def box_vertices(lo, hi, *, max_vertices=1 << 16):
+def box_vertices(lo, hi, *, max_vertices=1 << 16) -> np.ndarray:
     """All vertices of the box [lo, hi] (refused beyond ``max_vertices``)."""
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     n = lo.size
@@ -66,7 +66,7 @@ def box_vertices(lo, hi, *, max_vertices=1 << 16):
     return np.array([np.where(bits, hi, lo) for bits in itertools.product((0, 1), repeat=n)])
 
 
-def initial_distance_bound(net, K, P, vertices):
+def initial_distance_bound(net, K, P, vertices) -> float:
     """An upper bound on ``||T_x(0) - 0||_P`` over the convex hull of ``vertices``.
 
     ``T_x(0) = (I - K)(D σ_x(0) + ζ(x))``.  ``(I - K) ζ(x)`` is linear in x,
@@ -152,7 +152,7 @@ class DepthBound:
         }
 
 
-def apriori_depth(net, K, P, rate, vertices, tol, *, which="first", step_bound=None):
+def apriori_depth(net, K, P, rate, vertices, tol, *, which="first", step_bound=None) -> DepthBound:
     """Smallest J with the a priori bound on the control error ``<= tol``.
 
     Parameters
@@ -198,7 +198,7 @@ def apriori_depth(net, K, P, rate, vertices, tol, *, which="first", step_bound=N
     return DepthBound(depth, warm, float(rate), float(tol), float(bound), r0, gains, which)
 
 
-def aposteriori_bound(net, P, rate, V_last, V_prev, *, which="first"):
+def aposteriori_bound(net, P, rate, V_last, V_prev, *, which="first") -> np.ndarray:
     """Per-state bound on the control error from the last two iterates."""
     check_choice("which", which, WHICH)
     R = _sqrtm_psd(P)
@@ -208,7 +208,7 @@ def aposteriori_bound(net, P, rate, V_last, V_prev, *, which="first"):
     return c * rate / (1 - rate) * step
 
 
-def fixed_point_bound(problem, net, box_lo, box_hi):
+def fixed_point_bound(problem, net, box_lo, box_hi) -> np.ndarray | None:
     """Bound on ``|v*(x)|`` (per unit) over a box of states, input bounds only.
 
     Used for bounds relative to the fixed point (Zames–Falb certificates,
@@ -247,7 +247,7 @@ def fixed_point_bound(problem, net, box_lo, box_hi):
     return np.abs(net.D) @ nu_max + zeta_max
 
 
-def fixed_point_depth(rate, bound_constant, P, v_max, Wf_rows, tol):
+def fixed_point_depth(rate, bound_constant, P, v_max, Wf_rows, tol) -> tuple[int, float]:
     """A priori depth from a non-incremental certificate, relative to the fixed point.
 
     With ``||e_J||_P <= c ρ^J ||e_0||_P`` (filter started at zero) and a cold

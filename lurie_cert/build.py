@@ -67,7 +67,7 @@ class NetworkSynthesis:
         return bool(self.synthesis.certified)
 
     @property
-    def gain(self):
+    def gain(self) -> np.ndarray:
         return np.asarray(self.synthesis.gain)
 
     def summary(self) -> str:
@@ -323,7 +323,7 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
     return BuildResult(built, {**row, "why": why}, tuple(rows), check, status="measured", reason=reason)
 
 
-def soft_violation_bound(problem, weight, box_lo, box_hi):
+def soft_violation_bound(problem, weight, box_lo, box_hi) -> tuple[float, dict]:
     """Certified bound on the soft MPC's constraint violation over a box of states.
 
     With the bounds softened by ``weight * s²`` (:func:`lurie_cert.mpc.soften`),

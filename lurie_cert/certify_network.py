@@ -162,7 +162,7 @@ def _candidates(problem, formulation, scaling, gain):
 
 def certify_network(problem, *, gain=None, multiplier="circle", fir_order=1,
                            formulation="merged", scaling="auto", solver="auto", progress=None,
-                           states=None, time_budget=60.0):
+                           states=None, time_budget=60.0) -> NetworkCertificate:
     """Certify the unrolled network of ``problem`` with gain ``gain``.
 
     Parameters
@@ -255,7 +255,7 @@ def _local_linear_certificate(A):
 
 
 def regional_certificate(problem, net, K, obs, *, solver="auto", states=None, samples=300, seed=0,
-                         scaling_label="", progress=None, time_budget=60.0):
+                         scaling_label="", progress=None, time_budget=60.0) -> NetworkCertificate:
     """Local certificates per active set met on sampled states (see the module docstring).
 
     This is *not* a certificate of the network over the box: each holds

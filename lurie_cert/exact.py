@@ -159,7 +159,7 @@ def _from_interior_point(H, f, G, b, u0, lam0):
     return best
 
 
-def solve_exact(qp, X, *, raise_infeasible=False):
+def solve_exact(qp, X, *, raise_infeasible=False) -> ExactSolution:
     """Solve the condensed QP exactly at each state in ``X``.
 
     Parameters
@@ -241,7 +241,7 @@ def solve_exact(qp, X, *, raise_infeasible=False):
     return sol
 
 
-def fixed_point(net, X, *, raise_infeasible=True):
+def fixed_point(net, X, *, raise_infeasible=True) -> tuple[np.ndarray, np.ndarray, ExactSolution]:
     """Exact fixed point ``v*`` and exact ``u*`` of an implicit network at each state.
 
     The QP is solved exactly (:func:`solve_exact`), the unit activations

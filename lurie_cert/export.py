@@ -39,7 +39,7 @@ def _first_rows(built):
     return np.asarray(net.Yf)[: net.m], np.asarray(net.Wf)[: net.m]
 
 
-def certificate_lines(built):
+def certificate_lines(built) -> list[str]:
     """Human-readable claim of a network, one fact per line (every entry re-verified on load)."""
     net = built.net
     region = ", ".join(f"[{a:.17g}, {b:.17g}]" for a, b in zip(built.region_lo, built.region_hi))
@@ -129,7 +129,7 @@ def _c_arrays(built):
     return const, pol, f64, i32, other
 
 
-def c_source(built):
+def c_source(built) -> tuple[str, str, str]:
     """``(header, source, core)`` text of the C export (``core`` is ``lurie_polish_core.h``)."""
     net = built.net
     n, m, p = net.n, net.m, net.n_units
@@ -275,7 +275,7 @@ def _write_all(files):
                 os.unlink(tmp)
 
 
-def export_c(built, out_dir):
+def export_c(built, out_dir) -> tuple[Path, Path]:
     """Write ``lurie_net.h``, ``lurie_net.c`` and ``lurie_polish_core.h`` into ``out_dir``.
 
     Returns the paths of the header and the source.  ``out_dir`` is created
@@ -312,14 +312,14 @@ def _need_onnx():
     return onnx
 
 
-def onnx_model(built, *, opset=17):
+def onnx_model(built, *, opset=17) -> onnx.ModelProto:
     """The network as an ``onnx.ModelProto`` (float64, unrolled to the a priori depth)."""
     onnx = _need_onnx()
     from onnx import TensorProto, helper, numpy_helper
 
     net = built.net
     n, m = net.n, net.m
-    A1, B1, C1, c0 = built.layer_matrices(np.float64)
+    A1, B1, C1, c0 = built.layer_matrices(dtype=np.float64)
     Yf, Wf = _first_rows(built)
     kzero = not np.any(built.gain)
     state_thr = net.state_dependent
@@ -384,7 +384,7 @@ def onnx_model(built, *, opset=17):
     return model
 
 
-def export_onnx(built, out):
+def export_onnx(built, out) -> Path:
     """Write the ONNX model to ``out`` (a ``.onnx`` file, or a directory); returns the path."""
     out = Path(out)
     if out.suffix.lower() != ".onnx":

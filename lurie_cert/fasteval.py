@@ -223,7 +223,7 @@ def _load_kernel():
         return lib
 
 
-def kernel_status():
+def kernel_status() -> dict:
     """``{"available": bool, "path": str | None, "reason": str | None}``."""
     lib = _load_kernel()
     return {"available": lib is not None, "path": _STATE["path"], "reason": _STATE["error"]}
@@ -255,7 +255,7 @@ def _constants(built):
 
     net = built.net
     m = net.m
-    A1, B1, C1, c0 = built.layer_matrices(np.float64)
+    A1, B1, C1, c0 = built.layer_matrices(dtype=np.float64)
     const = {
         "A1": A1, "B1": B1, "C1": C1, "c0": c0,
         "kzero": not np.any(built.gain),
@@ -272,7 +272,7 @@ def _constants(built):
 
 
 def evaluate_batch(built, X, *, tol=None, early_exit=True, dtype=np.float64, chunk=_CHUNK,
-                   threads=None, backend="auto", polish=True):
+                   threads=None, backend="auto", polish=True) -> BatchResult:
     """First control move at every state of ``X``, with certified early exit and polish.
 
     Parameters
@@ -552,7 +552,7 @@ def _honest_bound(const, X, W, lo, hi):
     return const["factor1"] * np.linalg.norm((TW - W) @ const["R"], axis=1)
 
 
-def float32_error_effect(built, X, U32, *, sample=20000, seed=0, tol=None, backend="auto"):
+def float32_error_effect(built, X, U32, *, sample=20000, seed=0, tol=None, backend="auto") -> tuple[float, int]:
     """``max |u_float32 - u_float64|`` over a random sample of the states.
 
     Returns ``(effect, sample_size)``.  The float64 run uses the same

@@ -88,7 +88,7 @@ class GainFile:
         d["sha256"] = np.array(_digest(d))
         return d
 
-    def check_problem(self, qp, n_units):
+    def check_problem(self, qp, n_units) -> None:
         """Refuse (:class:`InputError`) when this gain was made for another problem or unit count."""
         fp = qp_fingerprint(qp)
         where = f"--gain {self.path}" if self.path else "the gain"
@@ -116,7 +116,7 @@ def _digest(d):
     return h.hexdigest()
 
 
-def save_gain(path, gain: GainFile):
+def save_gain(path, gain: GainFile) -> None:
     """Write a gain file (``.npz``), atomically."""
     from .io import atomic_write
 

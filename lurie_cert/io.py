@@ -59,7 +59,7 @@ def _fix_inf(value):
     return value
 
 
-def read_table_file(path):
+def read_table_file(path) -> dict:
     """Read a TOML, .npz or .mat file into a flat or nested dict of plain data."""
     path = Path(path)
     if not path.exists():
@@ -141,7 +141,7 @@ def _scalar_int(value, name):
     return int(fv)
 
 
-def problem_from_mapping(flat, *, source="input", require_cost=True):
+def problem_from_mapping(flat, *, source="input", require_cost=True) -> MPCProblem | QP:
     """Build an MPCProblem or QP from a flat mapping of names to arrays."""
     keys = set(flat)
     if keys & {"H", "G"} and keys & {"A", "B"}:
@@ -183,7 +183,7 @@ def _as_vector(value, name):
     return arr
 
 
-def load_problem(path):
+def load_problem(path) -> MPCProblem | QP:
     """Load an MPC problem or a raw QP from a TOML, .npz or .mat file."""
     data = read_table_file(path)
     if "lurie" in data:
@@ -191,7 +191,7 @@ def load_problem(path):
     return problem_from_mapping(_flatten(data, path), source=str(path))
 
 
-def load_model(path):
+def load_model(path) -> MPCProblem | QP:
     """Load a cost-free MPC model: returns (A, B, N, bounds dict)."""
     data = read_table_file(path)
     flat = _flatten(data, path)
@@ -200,7 +200,7 @@ def load_model(path):
     return problem_from_mapping(flat, source=str(path), require_cost=False)
 
 
-def load_matrix(path, name="matrix"):
+def load_matrix(path, *, name="matrix") -> np.ndarray:
     """Load a 2-D float array from .npy (no pickles) or .csv (no header)."""
     path = Path(path)
     if not path.exists():
@@ -240,9 +240,9 @@ def load_matrix(path, name="matrix"):
     return arr
 
 
-def load_states(path, n):
+def load_states(path, n) -> np.ndarray:
     """Load states (one per row) and check they have ``n`` finite columns."""
-    X = load_matrix(path, "states")
+    X = load_matrix(path, name="states")
     if X.ndim == 1:
         X = X.reshape(1, -1) if X.size == n else X.reshape(-1, 1)
     if X.ndim != 2:
@@ -257,7 +257,7 @@ def load_states(path, n):
     return X
 
 
-def atomic_write(path, writer):
+def atomic_write(path, writer) -> None:
     """Call ``writer(tmp_path)`` and move the result to ``path`` only on success."""
     path = Path(path)
     if path.parent and not path.parent.exists():
@@ -279,7 +279,7 @@ def atomic_write(path, writer):
             os.unlink(tmp)
 
 
-def save_array(path, arr):
+def save_array(path, arr) -> None:
     """Write an array to .npy or .csv, atomically."""
     path = Path(path)
     suffix = path.suffix.lower()

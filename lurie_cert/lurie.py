@@ -196,23 +196,23 @@ class LurieSystem:
 
     # ------------------------------------------------------------------ shape
     @property
-    def n_states(self):
+    def n_states(self) -> int:
         """Number of states ``n``."""
         return self.A.shape[0]
 
     @property
-    def n_channels(self):
+    def n_channels(self) -> int:
         """Number of nonlinear channels ``p``."""
         return self.B.shape[1]
 
     @property
-    def has_feedthrough(self):
+    def has_feedthrough(self) -> bool:
         """True when ``D`` is not zero."""
         return self._mode != "none"
 
     # ------------------------------------------------------------ constructors
     @classmethod
-    def from_network_error(cls, K, D, *, name="network error"):
+    def from_network_error(cls, K, D, *, name="network error") -> LurieSystem:
         """Error dynamics of an unrolled network, ``e+ = K e + (I - K) D phi~(e)``.
 
         Parameters
@@ -241,7 +241,7 @@ class LurieSystem:
         return cls(K, (np.eye(p) - K) @ D, np.eye(p), None, (0.0, 1.0), name)
 
     @classmethod
-    def gradient_descent(cls, m, L, *, alpha=None):
+    def gradient_descent(cls, m, L, *, alpha=None) -> LurieSystem:
         """Gradient method ``x+ = x - alpha f'(x)`` on ``f`` with ``m <= f'' <= L``.
 
         Parameters
@@ -262,7 +262,7 @@ class LurieSystem:
         return cls([[1.0]], [[-alpha]], [[1.0]], None, (m, L), f"gradient (alpha={alpha:.4g})")
 
     @classmethod
-    def nesterov(cls, m, L, *, alpha=None, beta=None):
+    def nesterov(cls, m, L, *, alpha=None, beta=None) -> LurieSystem:
         """Nesterov's accelerated method for strongly convex ``f``.
 
         ``x_{k+1} = y_k - alpha f'(y_k)``, ``y_k = x_k + beta (x_k - x_{k-1})``,
@@ -292,7 +292,7 @@ class LurieSystem:
                    f"nesterov (alpha={alpha:.4g}, beta={beta:.4g})")
 
     @classmethod
-    def heavy_ball(cls, m, L, *, alpha=None, beta=None):
+    def heavy_ball(cls, m, L, *, alpha=None, beta=None) -> LurieSystem:
         """Polyak's heavy-ball method ``x+ = x - alpha f'(x) + beta (x - x_prev)``.
 
         State ``(x_k, x_{k-1})``, output ``x_k`` (Lessard et al. 2016,
@@ -321,7 +321,7 @@ class LurieSystem:
                    f"heavy-ball (alpha={alpha:.4g}, beta={beta:.4g})")
 
     @classmethod
-    def from_toml_table(cls, table):
+    def from_toml_table(cls, table) -> LurieSystem:
         """Build a system from the ``[lurie]`` table of a TOML file.
 
         Parameters
@@ -352,7 +352,7 @@ class LurieSystem:
                    tuple(table.get("slope", (0.0, 1.0))), table.get("name", ""))
 
     # -------------------------------------------------------------- evaluation
-    def gain_system(self, s):
+    def gain_system(self, s) -> np.ndarray:
         """State matrix with ``phi`` replaced by the diagonal gain ``diag(s)``.
 
         Parameters
@@ -373,7 +373,7 @@ class LurieSystem:
         S = np.diag(s)
         return self.A + self.B @ S @ np.linalg.solve(np.eye(self.n_channels) - self.D @ S, self.C)
 
-    def output(self, x, phi, *, tol=1e-13, max_iter=10_000):
+    def output(self, x, phi, *, tol=1e-13, max_iter=10_000) -> tuple[np.ndarray, np.ndarray]:
         """Solve ``y = C x + D phi(y)`` and return ``(y, phi(y))``.
 
         Parameters
@@ -416,7 +416,7 @@ class LurieSystem:
             y = y_new
         return y, np.asarray(phi(y), dtype=float)
 
-    def step(self, x, phi):
+    def step(self, x, phi) -> np.ndarray:
         """One step ``x+ = A x + B phi(y)``.
 
         Parameters
@@ -431,7 +431,7 @@ class LurieSystem:
         _, u = self.output(x, phi)
         return self.A @ np.asarray(x, dtype=float) + self.B @ u
 
-    def simulate(self, x0, phi, n_steps):
+    def simulate(self, x0, phi, n_steps) -> np.ndarray:
         """Trajectory ``x_0, ..., x_N`` from ``x0``.
 
         Parameters

@@ -124,28 +124,28 @@ class QP:
         _readonly(self.H, self.F, self.G, self.S_u, self.w)
 
     @property
-    def n(self):
+    def n(self) -> int:
         """State dimension."""
         return self.F.shape[1]
 
     @property
-    def nu(self):
+    def nu(self) -> int:
         """Number of decision variables (N m)."""
         return self.H.shape[0]
 
     @property
-    def network_rows(self):
+    def network_rows(self) -> np.ndarray:
         """Indices of rows that depend on u (the others decide feasibility only)."""
         scale = max(1.0, np.abs(self.G).max(initial=0.0))  # G may have no rows
         return np.flatnonzero(np.abs(self.G).max(axis=1) > 1e-12 * scale)
 
     @property
-    def state_only_rows(self):
+    def state_only_rows(self) -> np.ndarray:
         """Indices of rows of G that are identically zero."""
         keep = set(self.network_rows.tolist())
         return np.array([i for i in range(self.G.shape[0]) if i not in keep], dtype=int)
 
-    def to_dict(self):
+    def to_dict(self) -> dict:
         """Plain-list form with the keys of ``lurie-cert condense --json``."""
         return {
             "H": self.H.tolist(),
@@ -156,7 +156,7 @@ class QP:
         }
 
     @classmethod
-    def from_arrays(cls, H, F, G, S_u, w, *, m=None, labels=()):
+    def from_arrays(cls, H, F, G, S_u, w, *, m=None, labels=()) -> QP:
         """Validate raw QP data, as given by a user, in our convention."""
         H = _matrix(H, "H")
         nu = H.shape[0]
@@ -210,16 +210,16 @@ class MPCProblem:
                   self.u_min, self.u_max, self.x_min, self.x_max)
 
     @property
-    def n(self):
+    def n(self) -> int:
         return self.A.shape[0]
 
     @property
-    def m(self):
+    def m(self) -> int:
         return self.B.shape[1]
 
     @classmethod
     def from_arrays(cls, A, B, Q, R, *, N, P=None, u_min=None, u_max=None,
-                    x_min=None, x_max=None):
+                    x_min=None, x_max=None) -> MPCProblem:
         """Validate and build an MPC problem; ``P`` defaults to the DARE solution."""
         A = _matrix(A, "A")
         if A.shape[0] != A.shape[1]:
@@ -267,7 +267,7 @@ class MPCProblem:
         return cls(A, B, Q, R, P, N, u_min, u_max, x_min, x_max)
 
     @classmethod
-    def from_statespace(cls, sys, Q, R, *, N, dt=None, method="zoh", **kwargs):
+    def from_statespace(cls, sys, Q, R, *, N, dt=None, method="zoh", **kwargs) -> MPCProblem:
         """Build from a python-control system: ``StateSpace`` or ``TransferFunction``.
 
         A ``TransferFunction`` is converted to a state-space realisation
@@ -302,7 +302,7 @@ class MPCProblem:
             raise InputError(f"the system is already discrete with dt = {sys.dt}; dt = {dt} contradicts it")
         return cls.from_arrays(np.asarray(sys.A), np.asarray(sys.B), Q, R, N=N, **kwargs)
 
-    def prediction_matrices(self):
+    def prediction_matrices(self) -> tuple[np.ndarray, np.ndarray]:
         """Return (Φ, Γ): stacked predictions x_1..x_N = Φ x + Γ u."""
         A, B, N, n, m = self.A, self.B, self.N, self.n, self.m
         Phi = np.zeros((N * n, n))
@@ -317,7 +317,7 @@ class MPCProblem:
         return Phi, Gam
 
 
-def condense(problem):
+def condense(problem) -> QP:
     """Condense an :class:`MPCProblem` into a :class:`QP` (docs/design-notes.md §1).
 
     Rows are ordered stage by stage: for each stage the input rows
@@ -366,7 +366,7 @@ def condense(problem):
     return QP(H, F, G, S_u, w, m, tuple(labels))
 
 
-def as_qp(obj):
+def as_qp(obj) -> QP:
     """Return the :class:`QP` of an :class:`MPCProblem` or a :class:`QP`."""
     if isinstance(obj, QP):
         return obj
@@ -382,7 +382,7 @@ def _simple_bound_rows(qp):
     return single & ~np.any(S != 0, axis=1)
 
 
-def soften(problem, weight):
+def soften(problem, weight) -> tuple[QP, int]:
     """The QP with its state (and other general) bounds made soft, with quadratic penalties.
 
     Every bound ``lo <= g u <= hi`` that is not a simple input bound becomes

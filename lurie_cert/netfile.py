@@ -60,7 +60,7 @@ FIELDS = frozenset({
     *_MPC_FIELDS, *_QP_FIELDS})
 
 
-def scaling_name_check(name, base, scale):
+def scaling_name_check(name, base, scale) -> tuple[bool | None, str]:
     """Where a scaling's name determines its vector (``none``, ``jacobi``), whether it is that vector.
 
     Returns ``(True, detail)``, ``(None, detail)`` for a name that is only
@@ -160,22 +160,22 @@ class BuiltNetwork:
     provenance: dict = field(default_factory=dict)
 
     @property
-    def n(self):
+    def n(self) -> int:
         return self.net.n
 
     @property
-    def m(self):
+    def m(self) -> int:
         return self.net.m
 
     @property
     def certified(self) -> bool:
         return self.claim == "certified"
 
-    def in_region(self, X):
+    def in_region(self, X) -> np.ndarray:
         X = np.atleast_2d(X)
         return np.all((X >= self.region_lo - 1e-12) & (X <= self.region_hi + 1e-12), axis=1)
 
-    def layer_matrices(self, dtype=np.float64):
+    def layer_matrices(self, *, dtype=np.float64) -> tuple:
         """(A1, B1, C1, c0) with ``v+ = v A1 + σ(v) B1 + x C1 + c0`` in row form."""
         p = self.net.n_units
         I = np.eye(p)
@@ -197,7 +197,8 @@ class BuiltNetwork:
                         "T": np.asarray(self.T).tolist()})
         return out
 
-    def evaluate(self, X, *, tol=None, early_exit=True, dtype=np.float64, chunk=65536, **kw):
+    def evaluate(self, X, *, tol=None, early_exit=True, dtype=np.float64, chunk=65536,
+                 **kw) -> tuple[np.ndarray, EvaluationReport]:
         """First control move at every state of ``X`` (batch x n), with its certified bound.
 
         Returns ``(U, report)``; see :func:`lurie_cert.fasteval.evaluate_batch`.
@@ -246,7 +247,7 @@ class BuiltNetwork:
 # checks (shared by load_network and lurie-cert verify)
 # --------------------------------------------------------------------------
 
-def verify_network_certificate(K, D, P, T, rate, *, margin=_LMI_MARGIN):
+def verify_network_certificate(K, D, P, T, rate, *, margin=_LMI_MARGIN) -> tuple[bool, str, dict]:
     """Re-check a circle certificate of the error dynamics in numpy.
 
     The error dynamics ``e+ = K e + (I-K) D φ~(e)``, ``φ~`` slope [0, 1],
@@ -393,7 +394,7 @@ def _rebuild(d, checks):
     return problem, net
 
 
-def check_network_arrays(d, *, public_key=None, checks=None):
+def check_network_arrays(d, *, public_key=None, checks=None) -> tuple:
     """Re-derive and re-check a network file's arrays.
 
     Returns ``(built, checks)``; ``checks`` (appended to in place) lists
@@ -534,7 +535,7 @@ def _check_signature(d, public_key):
 # public entry points
 # --------------------------------------------------------------------------
 
-def save_network(path, built, *, sign_key=None):
+def save_network(path, built, *, sign_key=None) -> None:
     """Write a :class:`BuiltNetwork` to ``path`` (.npz), atomically; sign it with ``sign_key`` (PEM)."""
     path = Path(path)
     if path.suffix.lower() != ".npz":
@@ -565,7 +566,7 @@ def _sign(key_path, digest):
     return key.sign(digest.encode()).hex()
 
 
-def check_network_file(path, *, public_key=None):
+def check_network_file(path, *, public_key=None) -> tuple:
     """``(built, checks)`` for ``lurie-cert verify``: raises :class:`InputError` for an unreadable
     file and returns ``(None, checks)`` with the failed check last when a claim fails."""
     d = _read(path)
@@ -576,7 +577,7 @@ def check_network_file(path, *, public_key=None):
         return None, checks + [(exc.field, False, exc.why)]
 
 
-def load_network(path, *, public_key=None):
+def load_network(path, *, public_key=None) -> BuiltNetwork:
     """Load a network file, re-deriving and re-checking everything; refuse anything else."""
     d = _read(path)
     try:

@@ -83,11 +83,11 @@ class ImplicitNetwork:
             a.setflags(write=False)
 
     @property
-    def n_units(self):
+    def n_units(self) -> int:
         return self.D.shape[0]
 
     @property
-    def n(self):
+    def n(self) -> int:
         return self.Zx.shape[1]
 
     @property
@@ -96,14 +96,14 @@ class ImplicitNetwork:
         return bool(np.any(self.lox) or np.any(self.hix))
 
     @property
-    def M(self):
+    def M(self) -> np.ndarray:
         """``I - D``: the (scaled) unit Gram matrix ``g H^-1 g'``."""
         return np.eye(self.n_units) - self.D
 
-    def zeta(self, X):
+    def zeta(self, X) -> np.ndarray:
         return X @ self.Zx.T + self.z0
 
-    def thresholds(self, X):
+    def thresholds(self, X) -> tuple[np.ndarray, np.ndarray]:
         """Return (lo, hi), each (batch, units)."""
         with np.errstate(invalid="ignore"):
             lo = self.lo0 + X @ self.lox.T
@@ -112,20 +112,20 @@ class ImplicitNetwork:
         hi = np.where(np.isposinf(self.hi0), np.inf, hi)
         return lo, hi
 
-    def activation(self, V, lo, hi):
+    def activation(self, V, lo, hi) -> np.ndarray:
         """Dead-zone ``σ(v) = v - clip(v, lo, hi)`` (a ReLU for one-sided units)."""
         return V - np.clip(V, lo, hi)
 
-    def output(self, X, S):
+    def output(self, X, S) -> np.ndarray:
         """Input sequence ``u = Y_f x + W_f σ`` for activations ``S``."""
         return X @ self.Yf.T + S @ self.Wf.T
 
-    def residual(self, X, V):
+    def residual(self, X, V) -> np.ndarray:
         """Fixed-point residual ``v - D σ(v) - ζ`` (the paper's Figure 3a)."""
         lo, hi = self.thresholds(X)
         return V - self.activation(V, lo, hi) @ self.D.T - self.zeta(X)
 
-    def with_scale(self, s, name):
+    def with_scale(self, s, name) -> ImplicitNetwork:
         """Return the network with unit i multiplied by ``s[i] > 0``."""
         s = np.asarray(s, dtype=float)
         if s.shape != (self.n_units,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
@@ -166,7 +166,7 @@ def _pair_rows(G, rows, tol=1e-10):
     return units
 
 
-def implicit_network(problem, *, formulation="merged", scaling="jacobi", centring="arithmetic"):
+def implicit_network(problem, *, formulation="merged", scaling="jacobi", centring="arithmetic") -> ImplicitNetwork:
     """Build the implicit network of an MPC problem or QP.
 
     Parameters
@@ -241,7 +241,7 @@ def implicit_network(problem, *, formulation="merged", scaling="jacobi", centrin
     return net.with_scale(scaling, "custom")
 
 
-def scaling_vector(M, method, *, centring="arithmetic"):
+def scaling_vector(M, method, *, centring="arithmetic") -> np.ndarray:
     """Diagonal row scaling of the unit Gram matrix ``M = g H^-1 g'``.
 
     ``"jacobi"``: ``s_i = 1 / sqrt(M_ii)``.  ``"auto"``: the diagonal ``E``
@@ -375,7 +375,7 @@ def _descend_scaling(Mn, start, *, maxiter=300):
     return cand if np.all(np.isfinite(cand)) and _condition(Mn, cand) < _condition(Mn, start) else start
 
 
-def as_gain(K, n_units):
+def as_gain(K, n_units) -> np.ndarray:
     """Gain as a (units x units) matrix: a number (K·I), a diagonal vector or a matrix."""
     K = np.asarray(K, dtype=float)
     if not np.all(np.isfinite(K)):
@@ -447,16 +447,16 @@ class LayerMap:
         lo, hi = net.thresholds(X)
         self.lo, self.hi = lo.astype(dtype), hi.astype(dtype)
 
-    def sigma(self, V):
+    def sigma(self, V) -> np.ndarray:
         return V - np.clip(V, self.lo, self.hi)
 
-    def __call__(self, V):
+    def __call__(self, V) -> np.ndarray:
         S = V - np.clip(V, self.lo, self.hi)
         if self.kzero:
             return S @ self.B1 + self.zeta
         return V @ self.A1 + S @ self.B1 + self.zeta
 
-    def select(self, keep):
+    def select(self, keep) -> LayerMap:
         """The same layer restricted to the states ``keep`` (a mask or indices)."""
         out = object.__new__(LayerMap)
         out.kzero, out.A1, out.B1 = self.kzero, self.A1, self.B1
@@ -464,12 +464,12 @@ class LayerMap:
         return out
 
 
-def layer_map(net, X, *, gain=0.0, dtype=np.float64):
+def layer_map(net, X, *, gain=0.0, dtype=np.float64) -> LayerMap:
     """The :class:`LayerMap` of ``net`` at the states ``X``."""
     return LayerMap(net, np.atleast_2d(np.asarray(X, dtype=float)), gain=gain, dtype=dtype)
 
 
-def unroll(net, X, *, depth, gain=0.0, V0=None, record=False, dtype=np.float64):
+def unroll(net, X, *, depth, gain=0.0, V0=None, record=False, dtype=np.float64) -> UnrolledResult:
     """Run the unrolled network for ``depth`` layers at every state of ``X``.
 
     Parameters
@@ -532,7 +532,7 @@ class Obstruction:
                 "groups": [list(g) for g in self.groups]}
 
 
-def obstruction(net, *, tol=1e-9):
+def obstruction(net, *, tol=1e-9) -> Obstruction | None:
     """Return an :class:`Obstruction` if ``D`` has an eigenvalue 1, else ``None``."""
     M = np.asarray(net.M)
     p = M.shape[0]

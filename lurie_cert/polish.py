@@ -48,7 +48,7 @@ def _forward(L, R):
     return Y
 
 
-def unique_rows(P, *, counts=False):
+def unique_rows(P, *, counts=False) -> tuple:
     """``np.unique(P, axis=0, return_inverse=True)`` for int8 patterns, by their bytes (much faster).
 
     Returns ``(rows, inverse)`` (and the counts with ``counts=True``); the
@@ -64,7 +64,7 @@ def unique_rows(P, *, counts=False):
     return (rows, inv, out[3]) if counts else (rows, inv)
 
 
-def unit_pattern(V, lo, hi):
+def unit_pattern(V, lo, hi) -> np.ndarray:
     """+1 where a unit is above its upper threshold, -1 below its lower one, 0 inside."""
     return (V > hi).astype(np.int8) - (V < lo).astype(np.int8)
 
@@ -99,7 +99,7 @@ class PolishResult:
 _FNV_OFFSET, _FNV_PRIME, _MASK = 14695981039346656037, 1099511628211, (1 << 64) - 1
 
 
-def pack_patterns(P):
+def pack_patterns(P) -> np.ndarray:
     """Unit patterns (rows of -1/0/+1) packed two bits per unit into uint64 words (the kernel's keys)."""
     P = np.atleast_2d(np.asarray(P, dtype=np.int8))
     p = P.shape[1]
@@ -167,12 +167,12 @@ class ActiveSetCache:
         self._bucket = {k.tobytes(): i for i, k in enumerate(keys)}
 
     @property
-    def n_sets(self):
+    def n_sets(self) -> int:
         return int(self.sets.shape[0])
 
     @classmethod
     def from_samples(cls, net, guesses, optimal, *, max_sets=4096, max_doubles=4_000_000, per_bucket=32,
-                     min_count=2):
+                     min_count=2) -> ActiveSetCache | None:
         """The cache of sampled (guess pattern, optimal pattern) pairs.
 
         Keeps the most frequent optimal sets within ``max_sets`` and
@@ -210,7 +210,7 @@ class ActiveSetCache:
             return None  # no bucket met one set twice: nothing worth guessing from
         return cls(net, sets[kept].reshape(-1, p), keys[keep], lists[keep])
 
-    def locate(self, X, keys, lo, hi):
+    def locate(self, X, keys, lo, hi) -> tuple[np.ndarray, np.ndarray]:
         """``(σ, found)``: the cached set whose region holds each state, tried in its bucket's order."""
         X = np.atleast_2d(X)
         s, p = X.shape[0], self.sets.shape[1]
@@ -232,7 +232,7 @@ class ActiveSetCache:
                 found[r] = True
         return sigma, found
 
-    def c_tables(self):
+    def c_tables(self) -> dict:
         """Arrays for the kernel: packed bucket keys, an FNV-1a open-addressing table, lists, laws."""
         p = self.sets.shape[1]
         keys = pack_patterns(self.keys) if self.keys.size else np.zeros((0, max(1, (2 * p + 63) // 64)),
@@ -360,7 +360,7 @@ class Polisher:
         self.sqrt_Mii = np.sqrt(np.maximum(np.diag(self.M), 0.0) + self.dM)
 
     # -- certificate -------------------------------------------------------
-    def multipliers(self, sigma):
+    def multipliers(self, sigma) -> tuple[np.ndarray, np.ndarray]:
         """Multipliers ``λ >= 0`` of the QP's network rows that ``σ`` encodes, and a wrong-sign flag."""
         up, low, c, nrows = self._rows
         nu_raw = np.atleast_2d(sigma) * self.scale
@@ -370,7 +370,7 @@ class Polisher:
         lam[:, low[hl]] = np.maximum(-nu_raw[:, hl], 0.0) / c[hl]
         return lam, np.any((nu_raw < 0) & ~hl, axis=1)
 
-    def point(self, X, sigma):
+    def point(self, X, sigma) -> np.ndarray:
         """``ū``: the Lagrangian minimiser ``Y_f x + W_f σ`` with its exact units clipped or snapped."""
         U = np.atleast_2d(X) @ self.Yf.T + np.atleast_2d(sigma) @ self.Wf.T
         ex = np.flatnonzero(self.exact)
@@ -381,7 +381,7 @@ class Polisher:
                 S < 0, self.snap_lo[ex], np.clip(U[:, k], self.var_lo[ex], self.var_hi[ex])))
         return U
 
-    def certify(self, X, sigma, *, pattern=None, tol=None):
+    def certify(self, X, sigma, *, pattern=None, tol=None) -> tuple[np.ndarray, np.ndarray]:
         """``(ū, bound)``: the certified point and the bound on its first move's error.
 
         The bound is the duality-gap one below; where it exceeds ``tol`` (or
@@ -437,7 +437,7 @@ class Polisher:
             bound[want] = np.minimum(bound[want], kkt)
         return Ub, bound
 
-    def certify_kkt(self, X, sigma, pattern, Ub, rho_u, un):
+    def certify_kkt(self, X, sigma, pattern, Ub, rho_u, un) -> np.ndarray:
         """The KKT certificate of an active set: a bound linear in the residuals, or inf.
 
         Let ``u_A`` solve the equality-constrained QP of the active set A
@@ -500,12 +500,12 @@ class Polisher:
             out[rows[ok]] = e_u[ok] * self.h_first * (1 + 1e-12)
         return out
 
-    def project_first(self, U):
+    def project_first(self, U) -> np.ndarray:
         """The first move clipped onto the input bounds (never farther from u*_0, which lies in them)."""
         return np.clip(np.atleast_2d(U)[:, : self.m], self.first_lo, self.first_hi)
 
     # -- polish ------------------------------------------------------------
-    def solve(self, X, pattern, *, singular="lstsq"):
+    def solve(self, X, pattern, *, singular="lstsq") -> tuple:
         """Unit activations of the fixed point on each state's pattern (batched by pattern).
 
         Returns ``(σ, wrong, ζ, lo, hi)``: ``wrong`` marks states whose
@@ -550,7 +550,7 @@ class Polisher:
         wrong |= np.any(((pattern > 0) & (sigma < 0)) | ((pattern < 0) & (sigma > 0)), axis=1)
         return sigma, wrong, zeta, lo, hi
 
-    def polish(self, X, V, *, steps=3, tol=np.inf, singular="lstsq"):
+    def polish(self, X, V, *, steps=3, tol=np.inf, singular="lstsq") -> PolishResult:
         """Polish each state from its iterate ``V``; up to ``steps`` active-set solves.
 
         A state stops at the first certified point with bound ``<= tol``

@@ -90,7 +90,7 @@ class Piece:
     def __post_init__(self):
         _readonly(self.E, self.e)
 
-    def __call__(self, X):
+    def __call__(self, X) -> np.ndarray:
         return np.atleast_2d(X) @ self.E.T + self.e
 
     def to_json(self) -> dict:
@@ -126,29 +126,29 @@ class PWALaw:
         _readonly(self.X, self.U, self.labels, self.u_min, self.u_max)
 
     @property
-    def n(self):
+    def n(self) -> int:
         return self.X.shape[1]
 
     @property
-    def m(self):
+    def m(self) -> int:
         return self.U.shape[1]
 
-    def interior(self):
+    def interior(self) -> int | None:
         """Index of the interior (unconstrained, linear) piece, or ``None``."""
         for i, p in enumerate(self.pieces):
             if p.kind == "interior":
                 return i
         return None
 
-    def kinds(self):
+    def kinds(self) -> dict:
         """Number of pieces of each kind."""
         return {k: sum(p.kind == k for p in self.pieces) for k in KINDS}
 
     @property
-    def unassigned(self):
+    def unassigned(self) -> int:
         return int(np.sum(self.labels < 0))
 
-    def fitting_residuals(self):
+    def fitting_residuals(self) -> np.ndarray:
         """Largest fitting residual of each piece, relative to the input scale."""
         scale = input_scale(self.U, self.u_min, self.u_max)
         return np.array([p.residual / scale.max() for p in self.pieces])
@@ -174,7 +174,7 @@ class PWALaw:
             dof += (int(sel.sum()) - self.n - 1) * int(free.sum())
         return float(np.sqrt(rss / dof)) if dof > 0 else None
 
-    def predict(self, X=None):
+    def predict(self, X=None) -> np.ndarray:
         """The law at the samples (each by its own piece); NaN where unassigned."""
         X = self.X if X is None else X
         out = np.full((X.shape[0], self.m), np.nan)
@@ -204,7 +204,7 @@ class PWALaw:
 # helpers
 # --------------------------------------------------------------------------
 
-def input_scale(U, u_min, u_max):
+def input_scale(U, u_min, u_max) -> np.ndarray:
     """Per-input scale: ``u_max - u_min`` when bounded, else the sample range (at least 1e-12)."""
     U = np.atleast_2d(U)
     rng = np.where(np.isfinite(u_max) & np.isfinite(u_min), u_max - u_min, np.nan)
@@ -302,7 +302,7 @@ def _active_law(qp, active):
                           np.asarray(qp.S_u)[act], np.asarray(qp.w)[act])
 
 
-def pwa_from_mpc(problem, X, *, tol=1e-9):
+def pwa_from_mpc(problem, X, *, tol=1e-9) -> PWALaw:
     """PWA law of an MPC problem met at the states ``X``.
 
     The QP is solved exactly at each state (:func:`lurie_cert.exact.solve_exact`);
@@ -356,7 +356,7 @@ def _input_bounds_of(qp):
     return u_min, u_max
 
 
-def enumerate_active_sets(problem, lo, hi, *, max_candidates=20000):
+def enumerate_active_sets(problem, lo, hi, *, max_candidates=20000) -> list:
     """Every active set whose critical region meets the box ``[lo, hi]`` with an interior.
 
     For small problems only: every subset of at most ``N m`` linearly
@@ -424,7 +424,7 @@ def _ncomb(n, k):
 # from samples
 # --------------------------------------------------------------------------
 
-def detect_saturation(U, *, min_share=0.05, min_count=5, rtol=1e-9):
+def detect_saturation(U, *, min_share=0.05, min_count=5, rtol=1e-9) -> list:
     """Inputs whose extreme sample value is shared by many samples.
 
     Returns a list of ``(input, value, count, side)`` with side +1 (max) or
@@ -586,7 +586,7 @@ def pwa_with_noise(X: np.ndarray, U: np.ndarray, *, u_min=None, u_max=None,
     return law, float(sigma)
 
 
-def pwa_from_samples(X, U, *, u_min=None, u_max=None, rtol=1e-7, noise=0.0, neighbours=None):
+def pwa_from_samples(X, U, *, u_min=None, u_max=None, rtol=1e-7, noise=0.0, neighbours=None) -> PWALaw:
     """Fit a PWA law to samples ``(x, u0)``.
 
     1. **Saturation**: a sample whose input ``j`` is within ``tol`` of a
@@ -724,7 +724,7 @@ def _fixed_point_law(net, pattern):
     return Ux, U0, Vx, V0
 
 
-def network_fixed_point(net, X, *, gain=0.0, max_depth=20000, tol=1e-13):
+def network_fixed_point(net, X, *, gain=0.0, max_depth=20000, tol=1e-13) -> tuple[np.ndarray, np.ndarray]:
     """Exact fixed point of an implicit network, by its activation pattern.
 
     The network is unrolled (gain ``gain``) until the pattern of every
@@ -813,7 +813,7 @@ def _unrolled_local_law(net, X, depth, gain):
     return U, J, pat
 
 
-def pwa_from_network(net, X, *, depth=None, gain=0.0, u_min=None, u_max=None):
+def pwa_from_network(net, X, *, depth=None, gain=0.0, u_min=None, u_max=None) -> PWALaw:
     """PWA law of the first move of one of our networks, from activation patterns.
 
     Parameters
@@ -881,14 +881,14 @@ class ReLUNetwork:
         _readonly(*self.weights, *self.biases)
 
     @property
-    def n(self):
+    def n(self) -> int:
         return self.weights[0].shape[1]
 
     @property
-    def outputs(self):
+    def outputs(self) -> int:
         return self.weights[-1].shape[0]
 
-    def __call__(self, X):
+    def __call__(self, X) -> np.ndarray:
         H = np.atleast_2d(np.asarray(X, dtype=float))
         for k, (W, b) in enumerate(zip(self.weights, self.biases)):
             H = H @ W.T + b
@@ -896,7 +896,7 @@ class ReLUNetwork:
                 H = np.maximum(H, 0.0)
         return H
 
-    def local_law(self, X):
+    def local_law(self, X) -> tuple[np.ndarray, np.ndarray, list]:
         """Exact local affine law at each state: (U, J, pattern keys)."""
         X = np.atleast_2d(np.asarray(X, dtype=float))
         s = X.shape[0]
@@ -915,7 +915,7 @@ class ReLUNetwork:
         return H, J, keys
 
     @classmethod
-    def from_arrays(cls, weights, biases):
+    def from_arrays(cls, weights, biases) -> ReLUNetwork:
         ws, bs = [], []
         if len(weights) != len(biases) or not weights:
             raise InputError("a ReLU network needs as many biases as weight matrices, at least one")
@@ -1050,7 +1050,7 @@ def _load_onnx(path):
     return ReLUNetwork.from_arrays(ws, bs)
 
 
-def load_relu_network(path):
+def load_relu_network(path) -> ReLUNetwork:
     """Load a feed-forward ReLU network from ``.onnx`` or ``.npz`` weights (``W0, b0, ...``)."""
     path = Path(path)
     if not path.exists():
@@ -1065,7 +1065,7 @@ def load_relu_network(path):
     raise InputError(f"{path}: unknown network file type {suffix!r} (expected .npz or .onnx)")
 
 
-def pwa_from_relu(net, X, *, m, u_min=None, u_max=None):
+def pwa_from_relu(net, X, *, m, u_min=None, u_max=None) -> PWALaw:
     """PWA law of the first ``m`` outputs of a feed-forward ReLU network.
 
     Each activation pattern met gives an exact affine law; patterns with
@@ -1089,7 +1089,7 @@ def pwa_from_relu(net, X, *, m, u_min=None, u_max=None):
 # plotting
 # --------------------------------------------------------------------------
 
-def plot_partition(law, path, *, title=None, grid_law=None, box=None, resolution=300):
+def plot_partition(law, path, *, title=None, grid_law=None, box=None, resolution=300) -> str | Path:
     """Plot a 2-D PWA partition coloured by piece (matplotlib, Agg backend).
 
     ``law`` gives the samples (dots, coloured by their piece).  If

@@ -42,7 +42,7 @@ def _plant(problem):
     return np.asarray(problem.A), np.asarray(problem.B)
 
 
-def simulate_mpc(problem, x0, steps):
+def simulate_mpc(problem, x0, steps) -> ClosedLoop:
     """Apply the exact MPC law for ``steps`` steps from ``x0``."""
     from .exact import solve_exact
 
@@ -60,7 +60,7 @@ def simulate_mpc(problem, x0, steps):
     return ClosedLoop(np.array(xs), np.array(us))
 
 
-def simulate_network(problem, net, x0, steps, *, depth, gain=0.0, warm_start=True, V0=None):
+def simulate_network(problem, net, x0, steps, *, depth, gain=0.0, warm_start=True, V0=None) -> ClosedLoop:
     """Apply an unrolled network for ``steps`` steps from ``x0``.
 
     With ``warm_start`` the first iterate of each step is the last iterate of

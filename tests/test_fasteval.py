@@ -64,7 +64,7 @@ def _reference(built, X, tol, early_exit, dtype):
     tested against the exact MPC in test_polish.py) where that is smaller.
     """
     net = built.net
-    A1, B1, C1, c0 = built.layer_matrices(dtype)
+    A1, B1, C1, c0 = built.layer_matrices(dtype=dtype)
     Xd = X.astype(dtype)
     zeta = Xd @ C1 + c0
     lo, hi = net.thresholds(X)

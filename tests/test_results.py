@@ -79,6 +79,16 @@ def test_every_result_has_a_summary_and_strict_json(problem, built):
         json.dumps(d, allow_nan=False)  # strict JSON: NaN and infinities are converted
 
 
+def test_every_result_type_is_in_the_package___all__():
+    import lurie_cert
+
+    names = ["ExactSolution", "UnrolledResult", "Obstruction", "DepthBound", "BatchResult", "EvaluationReport",
+             "PolishResult", "ClosedLoop", "PWALaw", "NetworkCertificate", "NetworkSynthesis", "BuildResult",
+             "Verification"]
+    assert [n for n in names if n not in lurie_cert.__all__] == []
+    assert all(hasattr(lurie_cert, n) for n in names)
+
+
 def test_summaries_say_what_they_measure(problem, built):
     from lurie_cert.exact import solve_exact
     from lurie_cert.network import implicit_network, obstruction

@@ -58,7 +58,7 @@ def gain_value(value):
 
         if not Path(value).exists():
             raise InputError(f"--gain {value}: neither a number nor an existing .npy/.csv file") from None
-        K = load_matrix(value, "gain")
+        K = load_matrix(value, name="gain")
         if not np.all(np.isfinite(K)):
             raise InputError(f"{value}: the gain contains NaN or inf") from None
         if K.ndim == 2 and 1 in K.shape:
@@ -88,7 +88,7 @@ def parse_gain(value, n_units):
             raise InputError(f"--gain {value}: a gain file carries the row scaling it was synthesised for, "
                              "and only 'certify --gain' reads it; here give a number or a bare .npy/.csv "
                              "matrix (np.load(FILE)['K'])") from None
-        K = load_matrix(value, "gain")
+        K = load_matrix(value, name="gain")
         if not np.all(np.isfinite(K)):
             raise InputError(f"{value}: the gain contains NaN or inf") from None
         if K.ndim == 2 and 1 in K.shape and K.size == n_units:

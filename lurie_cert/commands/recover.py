@@ -55,7 +55,7 @@ def load_samples(path, n, m):
     """Samples file -> (X, U), checking the column count."""
     from ..io import load_matrix
 
-    data = load_matrix(path, "samples")
+    data = load_matrix(path, name="samples")
     if data.ndim != 2:
         raise DimensionError(f"{path}: samples must be a 2-D table, found {data.ndim}-D")
     if data.shape[1] != n + m:

@@ -6,7 +6,8 @@ be rewritten freely under this convention:
 * Every fenced code block whose language is ``sh``, ``shell``, ``bash`` or
   ``console`` is scanned (``toml``, ``python`` and unlabelled blocks are not).
 * In it, a line (a leading ``$ `` prompt dropped, ``\\`` continuations
-  joined) is split on ``&&``; each part whose program is ``lurie-cert``
+  joined; in a ``console`` block only the ``$ `` lines, the rest being
+  output) is split on ``&&``; each part whose program is ``lurie-cert``
   (bare, or a path such as ``.venv/bin/lurie-cert``) is run.  Everything else
   (``python3 -m venv``, ``pip install``, ``openssl``, ``pytest``) is not.
 * The commands run in README order in one temporary directory that holds a
@@ -74,6 +75,8 @@ def parse_commands(text: str) -> list[dict]:
         body = [(k + 1, lines[k][len(indent):] if lines[k].startswith(indent) else lines[k].lstrip())
                 for k in range(i + 1, j)]
         if lang in SHELL_LANGS:
+            if lang == "console":
+                body = [(k, line) for k, line in body if line.startswith("$ ")]
             block = _block_commands(body)
             if block and _followed_by_refusal(lines, j + 1):
                 block[-1]["expect"] = 1 if block[-1]["expect"] is None else block[-1]["expect"]
@@ -279,11 +282,12 @@ def test_the_parser_follows_the_convention():
         "$ lurie-cert certify a.toml \\", "    --gain 0     # exits 1", "```",
         "```toml", "lurie-cert not-a-command", "```",
         "```sh", "lurie-cert certify b.toml", "```", "", "    NOT CERTIFIED: because",
-        "```sh", "lurie-cert certify c.toml --json  # the same rate: 0.5", "```"])
+        "```sh", "lurie-cert certify c.toml --json  # the same rate: 0.5", "```",
+        "```console", "$ lurie-cert verify d.npz", "lurie-cert verify: output, not a command", "```"])
     cmds = parse_commands(text)
     assert [c["argv"] for c in cmds] == [["condense", "a.toml", "--json"], ["certify", "a.toml", "--gain", "0"],
-                                         ["certify", "b.toml"], ["certify", "c.toml", "--json"]]
-    assert [c["expect"] for c in cmds] == [0, 1, 1, 0]
+                                         ["certify", "b.toml"], ["certify", "c.toml", "--json"], ["verify", "d.npz"]]
+    assert [c["expect"] for c in cmds] == [0, 1, 1, 0, 0]
     assert cmds[3]["rate"] == 0.5
     assert _inputs(["build", "p.toml", "--out", "N.npz", "--report=r.csv", "--states", "X.npy"]) == \
         ["p.toml", "X.npy"]

@@ -7,8 +7,10 @@ be rewritten freely under this convention:
   ``console`` is scanned (``toml``, ``python`` and unlabelled blocks are not).
 * In it, a line (a leading ``$ `` prompt dropped, ``\\`` continuations
   joined; in a ``console`` block only the ``$ `` lines, the rest being
-  output) is split on ``&&``; each part whose program is ``lurie-cert``
-  (bare, or a path such as ``.venv/bin/lurie-cert``) is run.  Everything else
+  output) is split on ``&&``, ``;``, ``||`` and ``|``; each part whose
+  program is ``lurie-cert`` (bare, or a path such as
+  ``.venv/bin/lurie-cert``; after any ``VAR=value`` prefixes, which it
+  gets) is run, and ``> FILE`` writes its stdout to FILE.  Everything else
   (``python3 -m venv``, ``pip install``, ``openssl``, ``pytest``) is not.
 * The commands run in README order in one temporary directory that holds a
   copy of ``examples/``, so a file one command writes (``--out K.npz``) is
@@ -108,14 +110,16 @@ def _line_commands(line, lineno):
         line = line[2:]
     if not line or line.startswith("#"):
         return []
+    lexer = shlex.shlex(line, posix=True, punctuation_chars=True)
+    lexer.whitespace_split, lexer.commenters = True, "#"
     try:
-        tokens = shlex.split(line, comments=True)
+        tokens = list(lexer)
     except ValueError:
         return []
     comment = line.split(" #", 1)[1] if " #" in line else ""
     parts, cur = [], []
     for t in tokens:
-        if t in ("&&", ";", "||"):
+        if t in ("&&", ";", "||", "|", "&"):
             parts.append(cur)
             cur = []
         else:
@@ -123,12 +127,24 @@ def _line_commands(line, lineno):
     parts.append(cur)
     cmds = []
     for part in parts:
-        if part and Path(part[0]).name == "lurie-cert":
-            m = re.search(r"\bexits? (\d)\b", comment)
-            rate = re.search(r"\brate:\s*([0-9.eE+-]+)", comment)
-            cmds.append({"argv": part[1:], "line": lineno, "expect": int(m.group(1)) if m else None,
-                         "rate": float(rate.group(1)) if rate else None,
-                         "text": "lurie-cert " + " ".join(part[1:])})
+        env = {}
+        while part and re.match(r"^[A-Za-z_]\w*=", part[0]):  # VAR=value lurie-cert ...
+            k, _, v = part.pop(0).partition("=")
+            env[k] = v
+        if not part or Path(part[0]).name != "lurie-cert":
+            continue
+        argv, stdout_to = [], None
+        it = iter(part[1:])
+        for t in it:
+            if t in (">", ">>"):
+                stdout_to = next(it, None)  # lurie-cert ... --json > CERT.json
+            else:
+                argv.append(t)
+        m = re.search(r"\bexits? (\d)\b", comment)
+        rate = re.search(r"\brate:\s*([0-9.eE+-]+)", comment)
+        cmds.append({"argv": argv, "line": lineno, "expect": int(m.group(1)) if m else None,
+                     "rate": float(rate.group(1)) if rate else None, "env": env, "stdout_to": stdout_to,
+                     "text": "lurie-cert " + " ".join(argv)})
     return cmds
 
 
@@ -223,9 +239,9 @@ def _env() -> dict:
     return env
 
 
-def _run(argv, workdir):
-    return subprocess.run([*_program(), *argv], cwd=workdir, env=_env(), capture_output=True, text=True,
-                          timeout=TIMEOUT)
+def _run(argv, workdir, env=None):
+    return subprocess.run([*_program(), *argv], cwd=workdir, env={**_env(), **(env or {})}, capture_output=True,
+                          text=True, timeout=TIMEOUT)
 
 
 def _inputs(argv):
@@ -289,6 +305,10 @@ def test_the_parser_follows_the_convention():
                                          ["certify", "b.toml"], ["certify", "c.toml", "--json"], ["verify", "d.npz"]]
     assert [c["expect"] for c in cmds] == [0, 1, 1, 0, 0]
     assert cmds[3]["rate"] == 0.5
+    cmds = parse_commands("```sh\nX=1 lurie-cert certify a.toml --json > CERT.json && lurie-cert verify CERT.json"
+                          " | head -3\n```")
+    assert [(c["argv"], c["env"], c["stdout_to"]) for c in cmds] == [
+        (["certify", "a.toml", "--json"], {"X": "1"}, "CERT.json"), (["verify", "CERT.json"], {}, None)]
     assert _inputs(["build", "p.toml", "--out", "N.npz", "--report=r.csv", "--states", "X.npy"]) == \
         ["p.toml", "X.npy"]
 
@@ -302,7 +322,9 @@ def test_readme_command(cmd, workdir):
                 f"README.md line {cmd['line']}: `{cmd['text']}` reads {name}, which no earlier README "
                 "command writes and tests/test_readme.py has no fixture for")
             FIXTURES[Path(name).name](path, workdir)
-    r = _run(cmd["argv"], workdir)
+    r = _run(cmd["argv"], workdir, cmd["env"])
+    if cmd["stdout_to"]:
+        (workdir / cmd["stdout_to"]).write_text(r.stdout)
     where = f"README.md line {cmd['line']}: `{cmd['text']}`"
     assert "Traceback" not in r.stderr, f"{where}\n{r.stderr}"
     assert r.returncode == cmd["expect"], f"{where}: exit {r.returncode}, README says {cmd['expect']}\n{r.stderr}"

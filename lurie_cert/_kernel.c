@@ -73,7 +73,7 @@
 #undef LC_SQRT
 #undef LC_INT
 
-int lc_abi_version(void) { return 5; }
+int lc_abi_version(void) { return 6; }
 
 /* The one-state path of the C export (lc_eval_one), over a batch: a scalar reference. */
 int64_t lc_eval_scalar(const lc_dims *d, const lc_weights *w, const double *X, const uint8_t *inside,

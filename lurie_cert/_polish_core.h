@@ -48,6 +48,8 @@ typedef struct {  /* weights: layer matrices in row form (p x p etc.), polish da
     const int8_t *csets;                        /* set patterns, p each */
     const int64_t *claw_off;                    /* per set: v*(x) law (p x (n+1)) then sigma_A law (k x (n+1)) */
     const double *claw;
+    const int64_t *ccert_off;                   /* per set: its law certificate (ActiveSetCache.c_tables) */
+    const double *ccert;
 } lc_weights;
 
 /* Thresholds of one state, in double (infinite ones stay infinite). */
@@ -122,6 +124,67 @@ static int lc_cache_locate(const lc_dims *d, const lc_weights *w, const double *
             sig[i] = v;
             a++;
         }
+        return 1;
+    }
+    return 0;
+}
+
+/* The law certificate of the cached sets of x's bucket, in the bucket's order, as
+ * ActiveSetCache.certify_laws (lurie_cert.polish.law_certificate): the set's affine laws at
+ * x and margins linear in |x|, no solve.  Returns 1 and writes ufirst (clipped), *bound
+ * for the first set certified within tol. */
+static int lc_cache_law(const lc_dims *d, const lc_weights *w, const double *x, const int8_t *pat,
+                        double *ufirst, double *bound)
+{
+    const int b = lc_cache_bucket(d, w, pat);
+    if (b < 0) return 0;
+    const int p = d->p, n = d->n, m = d->m, n1 = n + 1;
+    double xn = 0, xi = 0;
+    for (int k = 0; k < n; k++) {
+        xn += x[k] * x[k];
+        const double a = fabs(x[k]);
+        xi = a > xi ? a : xi;
+    }
+    xn = sqrt(xn) * (1 + 1e-12);
+    for (int c = 0; c < d->cper; c++) {
+        const int s = w->clists[(size_t)b * d->cper + c];
+        if (s < 0) return 0;
+        const double *C = w->ccert + w->ccert_off[s];
+        if (!(C[2] < INFINITY)) continue;  /* no law certificate for this set */
+        const int q = (int)C[0], k = (int)C[1];
+        const double e_sig = C[2] * xn + C[3], e_u = C[4] * xn + C[5];
+        const double *Uf = C + 6, *ufc = Uf + (size_t)m * n1, *E = ufc + 2 * m;
+        const double *ac = E + (size_t)k * n1, *Sr = ac + 2 * k;
+        const int8_t *sp = w->csets + (size_t)s * p;
+        int ok = 1;
+        for (int i = 0, a = 0; i < p && ok; i++) {
+            if (!sp[i]) continue;
+            double v = E[a * n1 + n];
+            for (int t = 0; t < n; t++) v += E[a * n1 + t] * x[t];
+            ok = ((double)sp[i] * v - (ac[2 * a] * xi + ac[2 * a + 1]) > e_sig);
+            a++;
+        }
+        for (int r = 0; r < q && ok; r++) {
+            const double *row = Sr + (size_t)r * (n1 + 3);
+            double v = row[n];
+            for (int t = 0; t < n; t++) v += row[t] * x[t];
+            ok = (v - (row[n1] * xi + row[n1 + 1]) > e_u * row[n1 + 2]);
+        }
+        if (!ok) continue;
+        double dmax = 0;
+        for (int j = 0; j < m; j++) {
+            const double dj = ufc[2 * j] * xi + ufc[2 * j + 1];
+            dmax = dj > dmax ? dj : dmax;
+        }
+        const double bb = (e_u * d->h_first + dmax) * (1 + 1e-12);
+        if (!(bb <= d->tol)) continue;
+        for (int j = 0; j < m; j++) {
+            double v = Uf[j * n1 + n];
+            for (int t = 0; t < n; t++) v += Uf[j * n1 + t] * x[t];
+            v = v < w->first_lo[j] ? w->first_lo[j] : v;
+            ufirst[j] = v > w->first_hi[j] ? w->first_hi[j] : v;
+        }
+        *bound = bb;
         return 1;
     }
     return 0;
@@ -313,6 +376,10 @@ static int lc_polish(const lc_dims *d, const lc_weights *w, const double *x, con
     int A[p];
     double sig[p], t[p], L[p * p], y[p], uf[d->m > 0 ? d->m : 1];
     for (int i = 0; i < p; i++) pat[i] = (int8_t)((v[i] > hi[i]) - (v[i] < lo[i]));
+    if (d->psteps && lc_cache_law(d, w, x, pat, ufirst, bound)) {  /* a cached law, certified */
+        (*solves)++;
+        return 1;
+    }
     if (d->psteps && lc_cache_locate(d, w, x, pat, lo, hi, sig)) {  /* the cached region, if any */
         (*solves)++;
         const double b = lc_certify(d, w, x, sig, NULL, lo, hi, uf);

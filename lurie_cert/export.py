@@ -122,9 +122,10 @@ def _c_arrays(built):
     if built.cache is not None:
         t = built.cache.c_tables()
         f64["claw"] = t["claw"]
+        f64["ccert"] = t["ccert"]
         i32.update(ctable=t["ctable"], clists=t["clists"])
         other = {"ckeys": ("uint64_t", t["ckeys"]), "csets": ("int8_t", t["csets"]),
-                 "claw_off": ("int64_t", t["claw_off"]), "cdims": (int(t["cwords"]), int(t["csize"]),
+                 "claw_off": ("int64_t", t["claw_off"]), "ccert_off": ("int64_t", t["ccert_off"]), "cdims": (int(t["cwords"]), int(t["csize"]),
                                                                   int(t["cper"]))}
     return const, pol, f64, i32, other
 

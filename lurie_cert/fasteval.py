@@ -55,7 +55,7 @@ from .errors import InputError
 __all__ = ["BatchResult", "evaluate_batch", "kernel_status", "float32_error_effect", "BACKENDS"]
 
 BACKENDS = ("auto", "c", "numpy", "c-scalar")
-_ABI = 5
+_ABI = 6
 _CHUNK = 65536
 
 
@@ -111,7 +111,7 @@ class _Dims(ctypes.Structure):
 _WEIGHTS = ("A1", "B1", "C1", "c0", "L", "lo0", "lox", "hi0", "hix", "Yf", "WfT", "A1d", "B1d",
             "C1d", "c0d", "Rd", "M", "D", "Zx", "z0", "H", "F", "g", "gnorm", "loxa", "hixa", "var",
             "gen", "has_lower", "snap_hi", "snap_lo", "var_lo", "var_hi", "first_lo", "first_hi", "Ld", "LH", "sqrt_Mii",
-            "ckeys", "ctable", "clists", "csets", "claw_off", "claw")
+            "ckeys", "ctable", "clists", "csets", "claw_off", "claw", "ccert_off", "ccert")
 
 
 class _Weights(ctypes.Structure):
@@ -408,10 +408,12 @@ def _cache_pointers(cache, arr):
         z64, z32 = np.zeros(1, dtype=np.uint64), np.zeros(1, dtype=np.int32)
         return {"ckeys": arr(z64, np.uint64), "ctable": arr(z32, np.int32), "clists": arr(z32, np.int32),
                 "csets": arr(np.zeros(1, dtype=np.int8), np.int8), "claw_off": arr(np.zeros(1, np.int64), np.int64),
-                "claw": arr(np.zeros(1), np.float64)}
+                "claw": arr(np.zeros(1), np.float64), "ccert_off": arr(np.zeros(1, np.int64), np.int64),
+                "ccert": arr(np.zeros(1), np.float64)}
     return {"ckeys": arr(t["ckeys"], np.uint64), "ctable": arr(t["ctable"], np.int32),
             "clists": arr(t["clists"], np.int32), "csets": arr(t["csets"], np.int8),
-            "claw_off": arr(t["claw_off"], np.int64), "claw": arr(t["claw"], np.float64)}
+            "claw_off": arr(t["claw_off"], np.int64), "claw": arr(t["claw"], np.float64),
+            "ccert_off": arr(t["ccert_off"], np.int64), "ccert": arr(t["ccert"], np.float64)}
 
 
 def _usable_cores():

@@ -152,6 +152,71 @@ class ActiveSetCache:
             self.E.append(E)
             self.V.append(Vx)
         self._bucket = {k.tobytes(): i for i, k in enumerate(keys)}
+        self.laws = None  # per-set law certificates, once attached to a Polisher
+        self._law_net = None
+
+    def attach(self, pol):
+        """Derive each set's law certificate for the polisher ``pol`` (see :func:`law_certificate`)."""
+        if self._law_net is pol.net and self.laws is not None:
+            return
+        self.laws = [law_certificate(pol, pat) for pat in self.sets]
+        self._law_net = pol.net
+        self._c_tables = None
+
+    def certify_laws(self, pol, X, keys, tol):
+        """``(U, bound, σ, found)``: the first cached set, in bucket order, whose law certificate holds.
+
+        The certificate (:func:`law_certificate`) needs no solve and no
+        residual at run time: only the set's affine laws at ``x`` and
+        margins linear in ``|x|``.  ``U`` is the full point ``ū(x)`` with its
+        first move clipped onto the input bounds; ``bound`` is inf where no
+        set is certified within ``tol``.
+        """
+        X = np.atleast_2d(X)
+        s, p = X.shape[0], self.sets.shape[1]
+        nu = pol.H.shape[0]
+        U = np.full((s, nu), np.nan)
+        sigma = np.zeros((s, p))
+        bound = np.full(s, np.inf)
+        found = np.zeros(s, dtype=bool)
+        if self.laws is None or s == 0:
+            return U, bound, sigma, found
+        Xa = np.c_[X, np.ones(s)]
+        xn = np.linalg.norm(X, axis=1) * (1 + 1e-12)
+        xi = np.abs(X).max(axis=1, initial=0.0)
+        b = np.array([self._bucket.get(k.tobytes(), -1) for k in np.atleast_2d(keys)], dtype=np.int64)
+        for c in range(self.lists.shape[1]):
+            cand = np.where(b >= 0, self.lists[np.maximum(b, 0), c], -1)
+            todo = np.flatnonzero(~found & (cand >= 0))
+            for j in np.unique(cand[todo]):
+                rows = todo[cand[todo] == j]
+                L = self.laws[j]
+                a_s, b_s, a_u, b_u = L["consts"]
+                if not np.isfinite(a_s):
+                    continue
+                e_sig = a_s * xn[rows] + b_s
+                e_u = a_u * xn[rows] + b_u
+                xr = xi[rows][:, None]
+                sg = Xa[rows] @ L["E"].T
+                ok = np.all(L["sign"] * sg - (L["act"][:, 0] * xr + L["act"][:, 1]) > e_sig[:, None], axis=1)
+                sl = Xa[rows] @ L["slack"].T
+                ok &= np.all(sl - (L["slack_err"][:, 0] * xr + L["slack_err"][:, 1])
+                             > e_u[:, None] * L["slack_err"][:, 2], axis=1)
+                uf = Xa[rows] @ L["first"].T
+                dmax = np.max(L["first_err"][:, 0] * xr + L["first_err"][:, 1], axis=1, initial=0.0)
+                bb = (e_u * pol.h_first + dmax) * (1 + 1e-12)
+                ok &= bb <= tol
+                r = rows[ok]
+                if r.size == 0:
+                    continue
+                U[r] = Xa[r] @ L["U"].T
+                U[r, :pol.m] = np.clip(uf[ok], pol.first_lo, pol.first_hi)
+                A = np.flatnonzero(self.sets[j])
+                if A.size:
+                    sigma[np.ix_(r, A)] = sg[ok]
+                bound[r] = bb[ok]
+                found[r] = True
+        return U, bound, sigma, found
 
     @property
     def n_sets(self):
@@ -238,10 +303,131 @@ class ActiveSetCache:
         off = np.concatenate([[0], np.cumsum((p + ks) * n1)]).astype(np.int64)
         flat = np.concatenate([np.r_[v.reshape(-1), e.reshape(-1)] for v, e in zip(self.V, self.E)]) \
             if self.V else np.zeros(1)
+        blocks = [_law_block(L) for L in self.laws] if self.laws is not None else \
+            [np.r_[0.0, e.shape[0], np.inf, np.inf, np.inf, np.inf] for e in self.E]  # never certified
+        coff = np.concatenate([[0], np.cumsum([bl.size for bl in blocks])]).astype(np.int64)
         return {"ckeys": np.ascontiguousarray(keys, dtype=np.uint64), "ctable": table,
                 "clists": np.ascontiguousarray(self.lists, dtype=np.int32), "csets": np.ascontiguousarray(self.sets),
                 "claw_off": off, "claw": np.ascontiguousarray(flat, dtype=np.float64),
+                "ccert_off": coff[:-1] if blocks else np.zeros(1, dtype=np.int64),
+                "ccert": np.ascontiguousarray(np.concatenate(blocks) if blocks else np.zeros(1), dtype=np.float64),
                 "cwords": keys.shape[1], "csize": T, "cper": self.lists.shape[1]}
+
+
+def law_certificate(pol, pat):
+    """The run-time certificate of one cached set's affine laws (no solve, no residual at run time).
+
+    A cached set ``A`` carries its unit activations ``σ̄(x) = E [x; 1]`` and
+    the point ``ū(x) = U [x; 1]`` (``U = [Y_f 0] + W_f Σ``, exact units
+    snapped), both with coefficients stored in floating point.  The KKT
+    certificate of :meth:`Polisher.certify_kkt` holds for the *real*
+    values of these laws, and its residuals are affine in ``x`` with
+    coefficients fixed by the set:
+
+    ``r_u(x) = (H U + [F 0] + g'Σ) [x; 1]``, ``r_b(x) = (g_A U - [T_A t_A]) [x; 1]``.
+
+    Computed here once, with the rounding of the products bounded by
+    ``γ (|H||U| + |F| + |g'||Σ|)`` (Higham 2002, §3.5), they give
+    ``||r_u||_{H^-1} <= a_u ||x||_2 + b_u`` and ``||r_b|| <= a_b ||x||_2 + b_b``,
+    hence the error bounds ``e_σ`` and ``e_u`` of the KKT certificate as
+    ``α ||x||_2 + β``.  At run time the laws are evaluated at ``x``: every
+    active ``σ̄_a`` must keep its side's sign by more than ``e_σ``, and every
+    inactive side's slack ``s_i(x) = S_i [x; 1]`` (coefficients computed here,
+    with their rounding) must exceed ``sqrt(S_ii) e_u``; the evaluation's own
+    rounding, ``γ (||c_x||_1 ||x||_inf + |c_1|)`` per row, is taken off each
+    side.  Then ``ū(x)`` is the optimum of its set and the QP's, and
+    ``|ū_0(x) - u*_0| <= e_u sqrt((H^-1)_jj) + rounding``.  A set whose
+    Gram matrix has no positive eigenvalue bound gets infinite constants
+    (never certified).
+    """
+    net = pol.net
+    p, n, m = net.n_units, net.n, pol.m
+    nu = pol.H.shape[0]
+    gam = 2.0 * pol.gamma  # gamma_k (k = nu + p + n + 2 terms, more than any sum here), doubled
+    # for the rounding of the error bounds themselves
+    A = np.flatnonzero(pat)
+    k = A.size
+    up_side = pat[A] > 0
+    T = np.where(up_side[:, None], np.c_[net.hix[A], net.hi0[A]], np.c_[net.lox[A], net.lo0[A]]) if k \
+        else np.zeros((0, n + 1))
+    none = {"U": np.zeros((nu, n + 1)), "first": np.zeros((m, n + 1)), "E": np.zeros((k, n + 1)),
+            "sign": pat[A].astype(float), "consts": (np.inf,) * 4, "act": np.zeros((k, 2)),
+            "first_err": np.zeros((m, 2)), "slack": np.zeros((0, n + 1)), "slack_err": np.zeros((0, 3))}
+    if not np.all(np.isfinite(T)):
+        return none
+    # the laws from the QP's own KKT system [H g_A'; g_A 0] [u; σ_A] = [-F x; t_A(x)] (not from
+    # I - D, which is dM away from g H^-1 g'), refined once with residuals in extended precision
+    Kk = np.block([[pol.H, pol.g[A].T], [pol.g[A], np.zeros((k, k))]])
+    rhs = np.r_[-np.c_[pol.F, np.zeros(nu)], T]
+    try:
+        sol = np.linalg.solve(Kk, rhs)
+        res = (rhs.astype(np.longdouble) - Kk.astype(np.longdouble) @ sol.astype(np.longdouble))
+        sol = sol + np.linalg.solve(Kk, res.astype(float))
+    except np.linalg.LinAlgError:
+        return none
+    if not np.all(np.isfinite(sol)):
+        return none
+    U, E = sol[:nu], sol[nu:]
+    Sig = np.zeros((p, n + 1))
+    Sig[A] = E
+    for i in A[pol.exact[A]]:
+        U[pol.var[i]] = 0.0
+        U[pol.var[i], n] = pol.snap_hi[i] if pat[i] > 0 else pol.snap_lo[i]
+    aU = np.abs(U)
+    g, ag = pol.g, np.abs(pol.g)
+    Fa = np.c_[pol.F, np.zeros(nu)]
+    Ru = pol.H @ U + Fa + g.T @ Sig
+    ERu = gam * (np.abs(pol.H) @ aU + np.abs(Fa) + ag.T @ np.abs(Sig))
+
+    def split(R, ER, scale=1.0):  # ||R [x; 1]||_2 <= a ||x||_2 + b
+        up = 1 + 1e-10
+        return (scale * (np.linalg.norm(R[:, :n]) + np.linalg.norm(ER[:, :n])) * up,
+                scale * (np.linalg.norm(R[:, n]) + np.linalg.norm(ER[:, n])) * up)
+
+    a_u, b_u = split(Ru, ERu, pol.inv_sqrt_lam)
+    consts = (np.inf, np.inf, np.inf, np.inf)
+    if k == 0:
+        consts = (0.0, 0.0, a_u, b_u)
+    else:
+        try:
+            Ls = np.linalg.cholesky(pol.M[np.ix_(A, A)])
+            fro = float(np.linalg.norm(np.linalg.inv(Ls))) * 1.01  # rounding of the inverse
+            lam = 1.0 / fro ** 2 - 4 * k * _qp.EPS * pol.lam_max_M - pol.dM
+        except np.linalg.LinAlgError:
+            lam = -1.0
+        if lam > 0:
+            Rb = g[A] @ U - T
+            ERb = gam * (ag[A] @ aU + np.abs(T))
+            a_b, b_b = split(Rb, ERb)
+            sl = np.sqrt(lam)
+            up = 1 + 1e-10
+            consts = ((a_u / sl + a_b / lam) * up, (b_u / sl + b_b / lam) * up,
+                      (a_u + a_b / sl) * up, (b_u + b_b / sl) * up)
+    act = np.c_[gam * np.abs(E[:, :n]).sum(axis=1), gam * np.abs(E[:, n])] if k else np.zeros((0, 2))
+    rows, errs = [], []
+    for i in np.flatnonzero(pat == 0):
+        for side, lo_side in ((np.r_[net.hix[i], net.hi0[i]], False), (np.r_[net.lox[i], net.lo0[i]], True)):
+            if not np.all(np.isfinite(side)):
+                continue
+            gU = g[i] @ U
+            row = gU - side if lo_side else side - gU
+            er = gam * (ag[i] @ aU + np.abs(side))
+            rows.append(row)
+            errs.append((gam * np.abs(row[:n]).sum() + er[:n].sum(), gam * abs(row[n]) + er[n], pol.sqrt_Mii[i]))
+    first = U[:m]
+    return {"U": U, "first": first, "E": E, "sign": pat[A].astype(float), "consts": consts, "act": act,
+            "first_err": np.c_[gam * np.abs(first[:, :n]).sum(axis=1), gam * np.abs(first[:, n])],
+            "slack": np.array(rows).reshape(-1, n + 1), "slack_err": np.array(errs, dtype=float).reshape(-1, 3)}
+
+
+def _law_block(L):
+    """One set's law certificate, flat for the kernel: q, k, the four constants, the first-move law
+    (m x (n+1)) and its rounding (m x 2), the active laws (k x (n+1)) and their rounding (k x 2), the
+    slack rows (q x (n+4))."""
+    q, k = L["slack"].shape[0], L["act"].shape[0]
+    return np.concatenate([[q, k], np.asarray(L["consts"], dtype=float), L["first"].ravel(),
+                           L["first_err"].ravel(), L["E"].ravel(), L["act"].ravel(),
+                           np.c_[L["slack"], L["slack_err"]].ravel()])
 
 
 class Polisher:
@@ -345,6 +531,8 @@ class Polisher:
         self.dM = float(np.linalg.norm(self.M - S, 2)) + 2.0 * (nu + p) * _qp.EPS * nb
         self.lam_max_M = float(np.linalg.eigvalsh(0.5 * (self.M + self.M.T))[-1]) * (1 + 1e-8) + self.dM
         self.sqrt_Mii = np.sqrt(np.maximum(np.diag(self.M), 0.0) + self.dM)
+        if cache is not None:
+            cache.attach(self)
 
     # -- certificate -------------------------------------------------------
     def multipliers(self, sigma):
@@ -556,8 +744,20 @@ class Polisher:
         todo = np.arange(s)
         steps = max(0, int(steps))
         if self.cache is not None and steps and todo.size:
+            # a cached set whose law certificate holds: no solve, no residual (counted as a solve)
+            Ul, bl, sl, hit = self.cache.certify_laws(self, X, pattern, tol)
+            hi_ = np.flatnonzero(hit)
+            if hi_.size:
+                used[hi_] += 1
+                Uout[hi_], bound[hi_], sig_out[hi_] = Ul[hi_], bl[hi_], sl[hi_]
+                todo = np.setdiff1d(todo, hi_)
+        if self.cache is not None and steps and todo.size:
             # the cached region that holds the state, if any: one certificate (counted as a solve)
-            sig_c, found = self.cache.locate(X, pattern, lo, hi)
+            sig_c, found = self.cache.locate(X[todo], pattern[todo], lo[todo], hi[todo])
+            found = np.isin(np.arange(s), todo[found])
+            sig_c_full = np.zeros((s, net.n_units))
+            sig_c_full[todo] = sig_c
+            sig_c = sig_c_full
             fi = np.flatnonzero(found)
             if fi.size:
                 used[fi] += 1

@@ -168,7 +168,7 @@ class ActiveSetCache:
         self.laws = None  # per-set law certificates, once attached to a Polisher
         self._law_net = None
 
-    def attach(self, pol):
+    def attach(self, pol) -> None:
         """Derive each set's law certificate for the polisher ``pol`` (see :func:`law_certificate`)."""
         if self._law_net is pol.net and self.laws is not None:
             return
@@ -176,7 +176,7 @@ class ActiveSetCache:
         self._law_net = pol.net
         self._c_tables = None
 
-    def certify_laws(self, pol, X, keys, tol):
+    def certify_laws(self, pol, X, keys, tol) -> tuple:
         """``(U, bound, σ, found)``: the first cached set, in bucket order, whose law certificate holds.
 
         The certificate (:func:`law_certificate`) needs no solve and no
@@ -327,7 +327,7 @@ class ActiveSetCache:
                 "cwords": keys.shape[1], "csize": T, "cper": self.lists.shape[1]}
 
 
-def law_certificate(pol, pat):
+def law_certificate(pol, pat) -> dict:
     """The run-time certificate of one cached set's affine laws (no solve, no residual at run time).
 
     A cached set ``A`` carries its unit activations ``σ̄(x) = E [x; 1]`` and

@@ -34,7 +34,7 @@ import numpy as np
 from . import _qp
 from ._util import check_choice, jsonable
 
-__all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns", "SINGULAR"]
+__all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns", "law_certificate", "SINGULAR"]
 
 # ``singular=``: dependent active rows solved by least squares, or the state marked wrong
 SINGULAR = ("lstsq", "fail")

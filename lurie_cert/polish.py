@@ -135,7 +135,9 @@ class ActiveSetCache:
         Zx, z0 = np.asarray(net.Zx), np.asarray(net.z0)
         self.sets, self.keys, self.lists = sets, keys, lists
         self.E, self.V = [], []
-        for pat in sets:
+        listed = np.zeros(sets.shape[0], dtype=bool)
+        listed[lists[lists >= 0]] = True
+        for pat, used in zip(sets, listed):
             A = np.flatnonzero(pat)
             up, dn = pat[A] > 0, pat[A] < 0
             # t_A(x) = t0 + T x on the active side
@@ -143,6 +145,10 @@ class ActiveSetCache:
             T = np.where(up[:, None], net.hix[A], net.lox[A])
             if np.any(~np.isfinite(t0)):
                 raise ValueError("a cached set activates a side that has no bound")
+            if not used:  # no bucket lists it: never tried (files written before the pruning)
+                self.E.append(np.zeros((A.size, n + 1)))
+                self.V.append(np.zeros((p, n + 1)))
+                continue
             try:
                 E = np.linalg.solve(M[np.ix_(A, A)], np.c_[Zx[A] - T, z0[A] - t0]) if A.size \
                     else np.zeros((0, n + 1))
@@ -159,7 +165,9 @@ class ActiveSetCache:
         """Derive each set's law certificate for the polisher ``pol`` (see :func:`law_certificate`)."""
         if self._law_net is pol.net and self.laws is not None:
             return
-        self.laws = [law_certificate(pol, pat) for pat in self.sets]
+        listed = np.zeros(self.sets.shape[0], dtype=bool)
+        listed[self.lists[self.lists >= 0]] = True
+        self.laws = [law_certificate(pol, pat) if ok else _no_law(pol, pat) for pat, ok in zip(self.sets, listed)]
         self._law_net = pol.net
         self._c_tables = None
 
@@ -260,7 +268,13 @@ class ActiveSetCache:
         keep = lists[:, 0] >= 0
         if not keep.any():
             return None  # no bucket met one set twice: nothing worth guessing from
-        return cls(net, sets[kept].reshape(-1, p), keys[keep], lists[keep])
+        lists = lists[keep]
+        # only the sets some bucket lists are worth their laws (and their load time)
+        used = np.unique(lists[lists >= 0])
+        remap = np.full(len(kept) + 1, -1, dtype=np.int64)
+        remap[used] = np.arange(used.size)
+        lists = np.where(lists >= 0, remap[lists], -1)
+        return cls(net, sets[kept][used].reshape(-1, p), keys[keep], lists)
 
     def locate(self, X, keys, lo, hi):
         """``(σ, found)``: the cached set whose region holds each state, tried in its bucket's order."""
@@ -345,39 +359,39 @@ def law_certificate(pol, pat):
     nu = pol.H.shape[0]
     gam = 2.0 * pol.gamma  # gamma_k (k = nu + p + n + 2 terms, more than any sum here), doubled
     # for the rounding of the error bounds themselves
+    c = pol.law_data()
     A = np.flatnonzero(pat)
     k = A.size
-    up_side = pat[A] > 0
-    T = np.where(up_side[:, None], np.c_[net.hix[A], net.hi0[A]], np.c_[net.lox[A], net.lo0[A]]) if k \
-        else np.zeros((0, n + 1))
-    none = {"U": np.zeros((nu, n + 1)), "first": np.zeros((m, n + 1)), "E": np.zeros((k, n + 1)),
-            "sign": pat[A].astype(float), "consts": (np.inf,) * 4, "act": np.zeros((k, 2)),
-            "first_err": np.zeros((m, 2)), "slack": np.zeros((0, n + 1)), "slack_err": np.zeros((0, 3))}
+    T = np.where((pat[A] > 0)[:, None], c["THi"][A], c["TLo"][A])
+    none = _no_law(pol, pat)
     if not np.all(np.isfinite(T)):
         return none
-    # the laws from the QP's own KKT system [H g_A'; g_A 0] [u; σ_A] = [-F x; t_A(x)] (not from
-    # I - D, which is dM away from g H^-1 g'), refined once with residuals in extended precision
-    Kk = np.block([[pol.H, pol.g[A].T], [pol.g[A], np.zeros((k, k))]])
-    rhs = np.r_[-np.c_[pol.F, np.zeros(nu)], T]
-    try:
-        sol = np.linalg.solve(Kk, rhs)
-        res = (rhs.astype(np.longdouble) - Kk.astype(np.longdouble) @ sol.astype(np.longdouble))
-        sol = sol + np.linalg.solve(Kk, res.astype(float))
-    except np.linalg.LinAlgError:
-        return none
-    if not np.all(np.isfinite(sol)):
-        return none
-    U, E = sol[:nu], sol[nu:]
-    Sig = np.zeros((p, n + 1))
-    Sig[A] = E
-    for i in A[pol.exact[A]]:
-        U[pol.var[i]] = 0.0
-        U[pol.var[i], n] = pol.snap_hi[i] if pat[i] > 0 else pol.snap_lo[i]
+    # the laws from the QP itself (the Gram matrix g H^-1 g', not I - D, which is dM away):
+    # σ_A = -S_AA^-1 (t_A + g_A H^-1 F x), u = -H^-1 (F x + g_A' σ_A)
+    lam = -1.0
+    E = np.zeros((0, n + 1))
+    if k:
+        try:
+            Lg = np.linalg.cholesky(c["S"][np.ix_(A, A)])
+            E = -_cho_solve(Lg, T + c["W"][A])
+            Ls = np.linalg.cholesky(pol.M[np.ix_(A, A)])
+            fro = float(np.linalg.norm(np.linalg.inv(Ls))) * 1.01  # rounding of the inverse
+            lam = 1.0 / fro ** 2 - 4 * k * _qp.EPS * pol.lam_max_M - pol.dM
+        except np.linalg.LinAlgError:
+            return none
+        if not (lam > 0 and np.all(np.isfinite(E))):
+            return none
+    U = -c["Q"] - c["P"][:, A] @ E
+    ex = A[pol.exact[A]]
+    if ex.size:
+        U[pol.var[ex]] = 0.0
+        U[pol.var[ex], n] = np.where(pat[ex] > 0, pol.snap_hi[ex], pol.snap_lo[ex])
     aU = np.abs(U)
-    g, ag = pol.g, np.abs(pol.g)
-    Fa = np.c_[pol.F, np.zeros(nu)]
-    Ru = pol.H @ U + Fa + g.T @ Sig
-    ERu = gam * (np.abs(pol.H) @ aU + np.abs(Fa) + ag.T @ np.abs(Sig))
+    g, ag = pol.g, c["ag"]
+    Ru = pol.H @ U + c["Fa"] + g[A].T @ E
+    ERu = gam * (c["aH"] @ aU + c["aFa"] + ag[A].T @ np.abs(E))
+    gU = g @ U
+    agU = ag @ aU
 
     def split(R, ER, scale=1.0):  # ||R [x; 1]||_2 <= a ||x||_2 + b
         up = 1 + 1e-10
@@ -385,39 +399,39 @@ def law_certificate(pol, pat):
                 scale * (np.linalg.norm(R[:, n]) + np.linalg.norm(ER[:, n])) * up)
 
     a_u, b_u = split(Ru, ERu, pol.inv_sqrt_lam)
-    consts = (np.inf, np.inf, np.inf, np.inf)
+    up = 1 + 1e-10
     if k == 0:
         consts = (0.0, 0.0, a_u, b_u)
     else:
-        try:
-            Ls = np.linalg.cholesky(pol.M[np.ix_(A, A)])
-            fro = float(np.linalg.norm(np.linalg.inv(Ls))) * 1.01  # rounding of the inverse
-            lam = 1.0 / fro ** 2 - 4 * k * _qp.EPS * pol.lam_max_M - pol.dM
-        except np.linalg.LinAlgError:
-            lam = -1.0
-        if lam > 0:
-            Rb = g[A] @ U - T
-            ERb = gam * (ag[A] @ aU + np.abs(T))
-            a_b, b_b = split(Rb, ERb)
-            sl = np.sqrt(lam)
-            up = 1 + 1e-10
-            consts = ((a_u / sl + a_b / lam) * up, (b_u / sl + b_b / lam) * up,
-                      (a_u + a_b / sl) * up, (b_u + b_b / sl) * up)
-    act = np.c_[gam * np.abs(E[:, :n]).sum(axis=1), gam * np.abs(E[:, n])] if k else np.zeros((0, 2))
-    rows, errs = [], []
-    for i in np.flatnonzero(pat == 0):
-        for side, lo_side in ((np.r_[net.hix[i], net.hi0[i]], False), (np.r_[net.lox[i], net.lo0[i]], True)):
-            if not np.all(np.isfinite(side)):
-                continue
-            gU = g[i] @ U
-            row = gU - side if lo_side else side - gU
-            er = gam * (ag[i] @ aU + np.abs(side))
-            rows.append(row)
-            errs.append((gam * np.abs(row[:n]).sum() + er[:n].sum(), gam * abs(row[n]) + er[n], pol.sqrt_Mii[i]))
+        a_b, b_b = split(gU[A] - T, gam * (agU[A] + np.abs(T)))
+        sl = np.sqrt(lam)
+        consts = ((a_u / sl + a_b / lam) * up, (b_u / sl + b_b / lam) * up,
+                  (a_u + a_b / sl) * up, (b_u + b_b / sl) * up)
+    act = np.c_[gam * np.abs(E[:, :n]).sum(axis=1), gam * np.abs(E[:, n])]
+    inact = pat == 0
+    hi_i = np.flatnonzero(inact & c["hi_ok"])
+    lo_i = np.flatnonzero(inact & c["lo_ok"])
+    rows = np.r_[c["THi"][hi_i] - gU[hi_i], gU[lo_i] - c["TLo"][lo_i]]
+    er = gam * np.r_[agU[hi_i] + np.abs(c["THi"][hi_i]), agU[lo_i] + np.abs(c["TLo"][lo_i])]
+    errs = np.c_[gam * np.abs(rows[:, :n]).sum(axis=1) + er[:, :n].sum(axis=1),
+                 gam * np.abs(rows[:, n]) + er[:, n], pol.sqrt_Mii[np.r_[hi_i, lo_i]]]
     first = U[:m]
     return {"U": U, "first": first, "E": E, "sign": pat[A].astype(float), "consts": consts, "act": act,
             "first_err": np.c_[gam * np.abs(first[:, :n]).sum(axis=1), gam * np.abs(first[:, n])],
-            "slack": np.array(rows).reshape(-1, n + 1), "slack_err": np.array(errs, dtype=float).reshape(-1, 3)}
+            "slack": rows.reshape(-1, n + 1), "slack_err": errs.reshape(-1, 3)}
+
+
+def _no_law(pol, pat):
+    """A set that no bucket lists: never tried, never certified."""
+    n, m, k = pol.net.n, pol.m, int(np.count_nonzero(pat))
+    return {"U": np.zeros((pol.H.shape[0], n + 1)), "first": np.zeros((m, n + 1)), "E": np.zeros((k, n + 1)),
+            "sign": pat[pat != 0].astype(float), "consts": (np.inf,) * 4, "act": np.zeros((k, 2)),
+            "first_err": np.zeros((m, 2)), "slack": np.zeros((0, n + 1)), "slack_err": np.zeros((0, 3))}
+
+
+def _cho_solve(L, B):
+    """``(L L')^-1 B`` for a lower Cholesky factor ``L`` (two triangular solves, numpy only)."""
+    return np.linalg.solve(L.T, np.linalg.solve(L, B))
 
 
 def _law_block(L):
@@ -533,6 +547,20 @@ class Polisher:
         self.sqrt_Mii = np.sqrt(np.maximum(np.diag(self.M), 0.0) + self.dM)
         if cache is not None:
             cache.attach(self)
+
+    def law_data(self):
+        """The QP's matrices the law certificates share (computed once): ``P = H^-1 g'``,
+        ``Q = H^-1 [F 0]``, the Gram matrix ``S = g P``, ``W = g Q``, the thresholds' laws."""
+        if getattr(self, "_law_data", None) is None:
+            net, n, nu = self.net, self.net.n, self.H.shape[0]
+            Fa = np.c_[self.F, np.zeros(nu)]
+            P = _cho_solve(self.LH, self.g.T)
+            Q = _cho_solve(self.LH, Fa)
+            THi, TLo = np.c_[net.hix, net.hi0], np.c_[net.lox, net.lo0]
+            self._law_data = {"P": P, "Q": Q, "S": self.g @ P, "W": self.g @ Q, "Fa": Fa, "aFa": np.abs(Fa),
+                              "aH": np.abs(self.H), "ag": np.abs(self.g), "THi": THi, "TLo": TLo,
+                              "hi_ok": np.all(np.isfinite(THi), axis=1), "lo_ok": np.all(np.isfinite(TLo), axis=1)}
+        return self._law_data
 
     # -- certificate -------------------------------------------------------
     def multipliers(self, sigma):

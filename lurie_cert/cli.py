@@ -37,13 +37,17 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{where}: {message}" if where else message)
 
 
-def build_parser():
+def build_parser(only=None):
+    """The argument parser; with ``only``, just that subcommand's (its module alone is imported:
+    start-up of ``evaluate NET.npz`` loads no other command's library code)."""
     parser = _Parser(prog="lurie-cert",
                      description="Certified unrolled-MPC networks: certify, synthesise, bound, build, export, recover.")
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
     for name in COMMANDS:
+        if only is not None and name != only:
+            continue
         try:
             module = importlib.import_module(f".commands.{name}", __package__)
         except ModuleNotFoundError as exc:
@@ -82,7 +86,8 @@ def main(argv=None):
     argv = _glue_dash_values(list(sys.argv[1:] if argv is None else argv))
     want_json = "--json" in argv
     try:
-        parser = build_parser()
+        first = next((a for a in argv if not a.startswith("-")), None)
+        parser = build_parser(only=first if first in COMMANDS and "--version" not in argv else None)
         args = parser.parse_args(argv)
         outcome = args.func(args)
     except NotCertifiable as exc:

@@ -407,17 +407,20 @@ def law_certificate(pol, pat):
         sl = np.sqrt(lam)
         consts = ((a_u / sl + a_b / lam) * up, (b_u / sl + b_b / lam) * up,
                   (a_u + a_b / sl) * up, (b_u + b_b / sl) * up)
-    act = np.c_[gam * np.abs(E[:, :n]).sum(axis=1), gam * np.abs(E[:, n])]
+    aE = np.abs(E)
+    act = gam * np.stack([aE[:, :n].sum(axis=1), aE[:, n]], axis=1)
     inact = pat == 0
     hi_i = np.flatnonzero(inact & c["hi_ok"])
     lo_i = np.flatnonzero(inact & c["lo_ok"])
-    rows = np.r_[c["THi"][hi_i] - gU[hi_i], gU[lo_i] - c["TLo"][lo_i]]
-    er = gam * np.r_[agU[hi_i] + np.abs(c["THi"][hi_i]), agU[lo_i] + np.abs(c["TLo"][lo_i])]
-    errs = np.c_[gam * np.abs(rows[:, :n]).sum(axis=1) + er[:, :n].sum(axis=1),
-                 gam * np.abs(rows[:, n]) + er[:, n], pol.sqrt_Mii[np.r_[hi_i, lo_i]]]
+    rows = np.concatenate([c["THi"][hi_i] - gU[hi_i], gU[lo_i] - c["TLo"][lo_i]])
+    er = gam * np.concatenate([agU[hi_i] + c["aTHi"][hi_i], agU[lo_i] + c["aTLo"][lo_i]])
+    ar = np.abs(rows)
+    errs = np.stack([gam * ar[:, :n].sum(axis=1) + er[:, :n].sum(axis=1), gam * ar[:, n] + er[:, n],
+                     pol.sqrt_Mii[np.concatenate([hi_i, lo_i])]], axis=1)
     first = U[:m]
+    af = aU[:m]
     return {"U": U, "first": first, "E": E, "sign": pat[A].astype(float), "consts": consts, "act": act,
-            "first_err": np.c_[gam * np.abs(first[:, :n]).sum(axis=1), gam * np.abs(first[:, n])],
+            "first_err": gam * np.stack([af[:, :n].sum(axis=1), af[:, n]], axis=1),
             "slack": rows.reshape(-1, n + 1), "slack_err": errs.reshape(-1, 3)}
 
 
@@ -559,6 +562,7 @@ class Polisher:
             THi, TLo = np.c_[net.hix, net.hi0], np.c_[net.lox, net.lo0]
             self._law_data = {"P": P, "Q": Q, "S": self.g @ P, "W": self.g @ Q, "Fa": Fa, "aFa": np.abs(Fa),
                               "aH": np.abs(self.H), "ag": np.abs(self.g), "THi": THi, "TLo": TLo,
+                              "aTHi": np.abs(THi), "aTLo": np.abs(TLo),
                               "hi_ok": np.all(np.isfinite(THi), axis=1), "lo_ok": np.all(np.isfinite(TLo), axis=1)}
         return self._law_data
 

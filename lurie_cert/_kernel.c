@@ -221,8 +221,40 @@ LC_INLINE void SUF(lc_run)(const lc_dims *d, const lc_weights *w, const int p, c
         }
         return;
     }
+    /* Layer 1 from v = 0 is v = zeta exactly when 0 lies within every unit's thresholds
+     * (s(0) = 0): for a state just loaded it is set here, in its lane, and polished at once;
+     * a state certified at layer 1 then never costs a vector layer.  Otherwise (or when the
+     * Lipschitz exit could already fire) the vector layer computes it as for any layer. */
+    const int first_here = d->early && d->psteps && depth > 1 && d->pfirst == 1;
+    double vd1[p];
     for (int l = 0; l < LW; l++) LC_LOAD(l);
     while (active > 0) {
+        for (int l = 0; first_here && l < LW; l++) {
+            while (who[l] >= 0 && j[l] == 0) {
+                int ok = 1;
+                for (int i = 0; i < p && ok; i++) ok = !((REAL)0 < lo[i][l]) && !((REAL)0 > hi[i][l]);
+                if (ok && d->certified) {   /* as the vector layer's exit test: ||zeta - 0||^2 */
+                    REAL dz = z[0][l] * z[0][l];
+                    for (int k = 1; k < p; k++) dz += z[k][l] * z[k][l];
+                    ok = !(dz <= cheap);
+                }
+                if (!ok) break;
+                const int64_t r = who[l];
+                for (int i = 0; i < p; i++) {
+                    v[i][l] = z[i][l];
+                    vd1[i] = (double)z[i][l];
+                    last[l][i] = (int8_t)((z[i][l] > hi[i][l]) - (z[i][l] < lo[i][l]));
+                }
+                j[l] = 1;
+                if (!lc_polish(d, w, X + r * n, zd[l], lod[l], hid[l], vd1, U + r * m, bound + r, solves + r))
+                    break;
+                layers[r] = 1;
+                polished[r] = 1;
+                active--;
+                LC_LOAD(l);
+            }
+        }
+        if (active == 0) break;
         for (int i = 0; i < p; i++) {       /* s = v - clip(v, lo, hi), blend by masks */
             vr c = v[i];
             vi mk = c < lo[i];

@@ -564,7 +564,7 @@ class Polisher:
         if cache is not None:
             cache.attach(self)
 
-    def law_data(self):
+    def law_data(self) -> dict:
         """The QP's matrices the law certificates share (computed once): ``P = H^-1 g'``,
         ``Q = H^-1 [F 0]``, the Gram matrix ``S = g P``, ``W = g Q``, the thresholds' laws."""
         if getattr(self, "_law_data", None) is None:

@@ -33,7 +33,7 @@ import numpy as np
 
 from . import _qp
 
-__all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns"]
+__all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns", "law_certificate"]
 
 
 def _forward(L, R):
@@ -231,15 +231,17 @@ class ActiveSetCache:
         return int(self.sets.shape[0])
 
     @classmethod
-    def from_samples(cls, net, guesses, optimal, *, max_sets=4096, max_doubles=4_000_000, per_bucket=32,
-                     min_count=2):
+    def from_samples(cls, net, guesses, optimal, *, max_sets=4096, max_doubles=4_000_000, per_bucket=128,
+                     min_count=1):
         """The cache of sampled (guess pattern, optimal pattern) pairs.
 
         Keeps the most frequent optimal sets within ``max_sets`` and
         ``max_doubles`` (their laws' size); each guess pattern becomes a
         bucket listing up to ``per_bucket`` kept sets met from it at least
-        ``min_count`` times (a set met once from a bucket is as likely a tail
-        as a region), most frequent first.
+        ``min_count`` times, most frequent first.  A wrong set costs little
+        now: its law certificate fails at its first violated row, with no
+        solve; so every set met is listed (a coarse key such as the first
+        layer's pattern can lead to a hundred regions).
         """
         guesses = np.asarray(guesses, dtype=np.int8)
         optimal = np.asarray(optimal, dtype=np.int8)
@@ -269,6 +271,7 @@ class ActiveSetCache:
         if not keep.any():
             return None  # no bucket met one set twice: nothing worth guessing from
         lists = lists[keep]
+        lists = lists[:, : max(1, int((lists >= 0).sum(axis=1).max()))]  # as wide as the longest list
         # only the sets some bucket lists are worth their laws (and their load time)
         used = np.unique(lists[lists >= 0])
         remap = np.full(len(kept) + 1, -1, dtype=np.int64)
@@ -382,6 +385,12 @@ def law_certificate(pol, pat):
         if not (lam > 0 and np.all(np.isfinite(E))):
             return none
     U = -c["Q"] - c["P"][:, A] @ E
+    if k:  # one step of iterative refinement: the certificate's constants are its residuals
+        Ru = pol.H @ U + c["Fa"] + pol.g[A].T @ E
+        HRu = _cho_solve(pol.LH, Ru)
+        dE = _cho_solve(Lg, pol.g[A] @ U - T - pol.g[A] @ HRu)
+        U = U - HRu - c["P"][:, A] @ dE
+        E = E + dE
     ex = A[pol.exact[A]]
     if ex.size:
         U[pol.var[ex]] = 0.0

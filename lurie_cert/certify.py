@@ -16,7 +16,10 @@ certificate passed an independent numpy check:
 
 A point that fails the check is "not certified at this rho".  The solver is
 never switched silently: ``solver="auto"`` picks Clarabel for small problems
-and SCS for large ones and the result says which ran.
+and, for large ones, the KYP/Riccati path of :mod:`lurie_cert.kyp` (or SCS
+for systems with feedthrough), and the result says which ran.  The KYP path
+produces the same ``(P, coefficients)`` and goes through the same check and
+the same bisection (:func:`_bisect`).
 
 :func:`vertex_lower_bound` gives the matching lower bound: linear gains
 ``phi(y) = S y`` with ``S`` diagonal in ``[m, L]`` are in the class, so the
@@ -61,6 +64,8 @@ __all__ = [
 #: one dense block of the PSD cone's svec, about O(n^6); DESIGN-NOTES section 6).
 CLARABEL_MAX_CHANNELS = 16
 _SCS_OPTIONS = {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iters": 1500}
+#: ``solver=`` of :func:`certify_rate`: two SDP solvers and the KYP/Riccati path.
+_CERTIFY_SOLVERS = ("auto", "clarabel", "scs", "riccati")
 #: SCS: strictness asked in the feasibility form (Schur >= eps I, P >= I).
 _SCS_STRICTNESS = 1e-4
 
@@ -232,7 +237,11 @@ def _vertex_search(system, *, max_exhaustive=16, max_evaluations=600, seed=0):
     """Largest spectral radius over gain vertices ``S in {m, L}^p``.
 
     Exhaustive for ``p <= max_exhaustive``; beyond, the all-``m`` and all-``L``
-    vertices, random vertices and greedy single-flip ascent from the best ones.
+    vertices, random vertices and single-flip ascent from the best ones.
+    Without feedthrough the ascent is guided: the first-order change of the
+    outermost eigenvalues under each flip (left and right eigenvectors) orders
+    the flips, so that a few exact evaluations per accepted flip suffice at
+    hundreds of channels; with feedthrough flips are tried in random order.
     Returns ``(value, s)``.
     """
     m, L = system.slope
@@ -255,27 +264,60 @@ def _vertex_search(system, *, max_exhaustive=16, max_evaluations=600, seed=0):
     rng = np.random.default_rng(seed)
     evals = 0
     starts = [np.full(p, m), np.full(p, L)]
-    starts += [np.where(rng.random(p) < 0.5, m, L) for _ in range(16)]
+    starts += [np.where(rng.random(p) < 0.5, m, L) for _ in range(16 if p <= 100 else 6)]
     scored = []
     for s in starts:
         scored.append((radius(s), s))
         evals += 1
     scored.sort(key=lambda t: -t[0])
     best, best_s = scored[0]
-    # Greedy ascent by single flips from the two best starts.
+
+    def flip(s, i):
+        t = s.copy()
+        t[i] = L if t[i] == m else m
+        return t
+
+    def guided_order(s):
+        # d lambda = delta_i (w' B e_i)(e_i' C v) / (w' v) for the eigenvalues near the
+        # spectral radius (Kato's first-order perturbation of a simple eigenvalue).
+        try:
+            lam, wl, vr = sla.eig(system.gain_system(s), left=True, right=True)
+        except (np.linalg.LinAlgError, ValueError):
+            return rng.permutation(p)
+        top = np.abs(lam) >= (1.0 - 1e-3) * np.abs(lam).max()
+        delta = np.where(s == m, L - m, m - L)
+        gain = np.full(p, -np.inf)
+        for k in np.flatnonzero(top):
+            v, w = vr[:, k], wl[:, k]
+            den = w.conj() @ v
+            if abs(den) < 1e-300:
+                continue
+            dl = delta * (w.conj() @ system.B) * (system.C @ v) / den
+            unit = np.conj(lam[k]) / max(abs(lam[k]), 1e-300)
+            gain = np.maximum(gain, np.real(unit * dl))
+        return np.argsort(-gain)
+
+    guided = not system.has_feedthrough
+    # One evaluation costs O(p^3): beyond 100 channels the budget shrinks with
+    # the cost, and the guided order makes the few evaluations count.
+    max_evaluations = max(40, int(max_evaluations * min(1.0, (100.0 / p) ** 3)))
     for r0, s0 in scored[:2]:
         s, r = s0.copy(), r0
         improved = True
         while improved and evals < max_evaluations:
             improved = False
-            for i in rng.permutation(p):
-                t = s.copy()
-                t[i] = L if t[i] == m else m
+            order = guided_order(s) if guided else rng.permutation(p)
+            tries = 0
+            for i in order:
+                t = flip(s, i)
                 rt = radius(t)
                 evals += 1
+                tries += 1
                 if rt > r + 1e-14:
                     s, r, improved = t, rt, True
-                if evals >= max_evaluations:
+                    if guided:
+                        break  # re-linearise at the new vertex
+                if evals >= max_evaluations or (guided and tries >= 8 and p > 100):
                     break
         if r > best:
             best, best_s = r, s
@@ -430,8 +472,27 @@ def simulated_worst_rate(system, *, n_trials=50, n_steps=200, seed=0):
 
 
 def _pick_solver(solver, n_channels):
+    """The SDP solver of ``solver="auto"`` for ``n_channels`` (synthesis SDPs)."""
     if solver == "auto":
         return "clarabel" if n_channels <= CLARABEL_MAX_CHANNELS else "scs"
+    return solver
+
+
+def _pick_certify_solver(solver, system):
+    """The method of ``solver="auto"`` for certifying ``system``.
+
+    Clarabel up to 16 channels; beyond, the KYP/Riccati path of
+    :mod:`lurie_cert.kyp` when it applies (no feedthrough), else SCS.
+    """
+    from .kyp import kyp_applicable
+
+    if solver == "auto":
+        if system.n_channels <= CLARABEL_MAX_CHANNELS:
+            return "clarabel"
+        return "riccati" if kyp_applicable(system) else "scs"
+    if solver == "riccati" and not kyp_applicable(system):
+        raise InputError("solver='riccati' needs a system without feedthrough (y = C x); "
+                         "use 'auto', 'clarabel' or 'scs'")
     return solver
 
 
@@ -494,6 +555,7 @@ class _Stats:
         self.time = 0.0
         self.status = None
         self.last_status = None
+        self.extra = {}
 
     def add(self, status, seconds):
         self.n_solves += 1
@@ -501,8 +563,10 @@ class _Stats:
         self.last_status = status
 
     def as_dict(self):
-        return {"name": self.name, "status": self.status or self.last_status,
-                "solve_time": round(self.time, 4), "n_solves": self.n_solves}
+        out = {"name": self.name, "status": self.status or self.last_status,
+               "solve_time": round(self.time, 4), "n_solves": self.n_solves}
+        out.update(self.extra)
+        return out
 
 
 class _FixedSystemSDP:
@@ -617,8 +681,8 @@ def _system_iv(system):
 def _certify_iv(system, multiplier, fir_order, solver, rho_tol, margin, progress, bracket):
     _system_iv(system)
     mult = Multiplier.from_options(multiplier, fir_order)
-    if solver not in ("auto", "clarabel", "scs"):
-        raise InputError(f"solver: expected 'auto', 'clarabel' or 'scs', found {solver!r}")
+    if solver not in _CERTIFY_SOLVERS:
+        raise InputError(f"solver: expected one of {', '.join(map(repr, _CERTIFY_SOLVERS))}, found {solver!r}")
     try:
         rho_tol = float(rho_tol)
         margin = float(margin)
@@ -638,7 +702,7 @@ def _certify_iv(system, multiplier, fir_order, solver, rho_tol, margin, progress
         if not (0 <= lo < hi <= 1):
             raise InputError(f"bracket: need 0 <= lo < hi <= 1, found ({lo}, {hi})")
         bracket = (lo, hi)
-    return mult, _pick_solver(solver, system.n_channels), rho_tol, margin, bracket
+    return mult, _pick_certify_solver(solver, system), rho_tol, margin, bracket
 
 
 def _bound_constant(P, n_x):
@@ -725,8 +789,11 @@ def certify_rate(system, *, multiplier="circle", fir_order=1, solver="auto", rho
         result and is never worse.
     fir_order : int, optional
         Lags of the Zames-Falb FIR (only with ``"zames-falb"``).
-    solver : {"auto", "clarabel", "scs"}, optional
-        ``"auto"`` uses Clarabel up to 16 channels and SCS beyond.
+    solver : {"auto", "clarabel", "scs", "riccati"}, optional
+        ``"auto"`` uses Clarabel up to 16 channels and, beyond, the KYP path
+        (``"riccati"``, :mod:`lurie_cert.kyp`: multipliers searched in the
+        frequency domain, ``P`` from one Riccati equation per rate) for
+        systems without feedthrough, SCS otherwise.
     rho_tol : float, optional
         Bisection tolerance on the rate.
     margin : float, optional
@@ -769,7 +836,16 @@ def certify_rate(system, *, multiplier="circle", fir_order=1, solver="auto", rho
     if hi <= lo:
         lo, hi = lb, 1.0
 
-    circle = _FixedSystemSDP(system, Multiplier("circle", 0), solver_name, stats)
+    def certifier(m, start=None):
+        # One attempt object per multiplier class: the SDP at fixed rho, or the
+        # KYP search with a Riccati Lyapunov matrix; both verify like verify_point.
+        if solver_name == "riccati":
+            from .kyp import KYPCertifier
+
+            return KYPCertifier(system, m, stats, verify_or_repair=_verify_or_repair, start=start)
+        return _FixedSystemSDP(system, m, solver_name, stats)
+
+    circle = certifier(Multiplier("circle", 0))
     best = _bisect(lambda r: circle.attempt(r, margin), lo, hi, rho_tol, progress, "circle")
     best_order = 0
     notes = []
@@ -779,7 +855,7 @@ def certify_rate(system, *, multiplier="circle", fir_order=1, solver="auto", rho
         zf_hi = best["rho"] if best is not None else hi
         if zf_hi - lo <= rho_tol:
             break
-        zf = _FixedSystemSDP(system, Multiplier("zames-falb", order), solver_name, stats)
+        zf = certifier(Multiplier("zames-falb", order), start=circle)
         res = _bisect(lambda r: zf.attempt(r, margin), lo, zf_hi, rho_tol, progress,
                       f"zames-falb order {order}", improve=best is not None)
         if res is not None:

@@ -298,9 +298,9 @@ def _vertex_search(system, *, max_exhaustive=16, max_evaluations=600, seed=0):
         return np.argsort(-gain)
 
     guided = not system.has_feedthrough
-    # One evaluation costs O(p^3): beyond 100 channels the budget shrinks with
+    # One evaluation costs O(p^3): beyond 60 channels the budget shrinks with
     # the cost, and the guided order makes the few evaluations count.
-    max_evaluations = max(40, int(max_evaluations * min(1.0, (100.0 / p) ** 3)))
+    max_evaluations = max(40, int(max_evaluations * min(1.0, (60.0 / p) ** 3)))
     for r0, s0 in scored[:2]:
         s, r = s0.copy(), r0
         improved = True

@@ -329,6 +329,16 @@ class _InteriorPoint:
             r = f.r
             HG = f.H @ G
             HGH = HG @ f.H.conj().T
+            if not self.lay.order:
+                # circle: F = T - r^2 H' T H, E_i = e_i e_i' - r^2 H' e_i e_i' H, so
+                # tr(G E_i G E_j) = |G_ij|^2 - r^2 (|HG_ij|^2 + |HG_ji|^2) + r^4 |HGH'_ij|^2
+                aG, aHG = np.abs(G) ** 2, np.abs(HG) ** 2
+                grad[:p] += np.real(np.diag(G)) - r * r * np.real(np.diag(HGH))
+                hess[:p, :p] -= aG - (r * r) * (aHG + aHG.T) + r ** 4 * np.abs(HGH) ** 2
+                hess[:p, n] += aG.sum(axis=1) - (r * r) * aHG.sum(axis=1)
+                grad[n] -= np.real(np.trace(G))
+                hess[n, n] -= aG.sum()
+                continue
             GH = HG.conj().T
 
             def M(u, v):  # U G V' for U, V in {P, Q}
@@ -378,8 +388,8 @@ class _InteriorPoint:
                   for f in self.freqs)
         if lam > target:
             return theta, lam, "feasible", 0
-        t = lam - 0.1
-        mu = 0.1 / self.nu
+        t = lam - 0.01 * (1.0 + abs(lam))
+        mu = 0.01 / self.nu
         c = np.zeros(n + 1)
         c[:p] = 1.0
         KKT = np.zeros((n + 2, n + 2))
@@ -411,10 +421,10 @@ class _InteriorPoint:
                 best = (theta, t)
             if t > target:
                 return theta, t, "feasible", newton
-            if dec < 0.5:
+            if dec < 1.0:
                 if t + mu * (self.nu + math.sqrt(self.nu) + 1.0) < target:
                     return best[0], best[1], "infeasible", newton
-                mu *= 0.2
+                mu *= 0.1
         return best[0], best[1], "stalled", max_newton
 
 

@@ -229,8 +229,9 @@ class _Layout:
         if not self.order:
             return {"T": d.copy()}
         w = rho ** (-2.0 * np.arange(1, self.order + 1))
-        h0 = np.maximum(g @ w + gp.sum(axis=1), g.sum(axis=1) + gp @ w)
-        h0 = np.minimum(h0, d)
+        need = np.maximum(g @ w + gp.sum(axis=1), g.sum(axis=1) + gp @ w)
+        # (ZF) with a little room, so that rounding cannot make a slack negative
+        h0 = np.minimum(need * (1.0 + 1e-9) + 1e-15, d)
         return {"T": d - h0, "h0": h0, "causal": g.copy(), "anticausal": gp.copy()}
 
 
@@ -258,6 +259,7 @@ class _Frequency:
 
     def __init__(self, z, H, r, order):
         self.z, self.H, self.r = z, H, r
+        self.weight = 1.0  # the constraint is weight * F_theta >= t I (same feasible set)
         I = np.eye(H.shape[0])
         self.Pz, self.Qz = r * H - I, r * H + I
         self.blocks = [(-1.0 + 0j, "P", "Q")]
@@ -305,12 +307,24 @@ class _InteriorPoint:
                                    np.hstack(a), np.hstack(b)])                               # (ZF)
         self.nu = len(freqs) * p + self.A_in.shape[0]
 
+    def grid_margin(self, theta):
+        """``min_k lambda_min(F_theta(omega_k))`` for ``theta`` normalised to ``sum(d) = p``."""
+        p = self.lay.p
+        theta = np.asarray(theta, float) * (p / max(float(np.sum(theta[:p])), 1e-300))
+        return min(f.weight * float(np.linalg.eigvalsh(_margin_matrix(f.Pz, f.Qz, f.z, theta, self.lay))[0])
+                   for f in self.freqs)
+
+    def _value(self, theta, t, mu, chols):
+        """The barrier ``t / mu + sum_k log det(w_k F_k - t I) + sum log s`` at a factorised point."""
+        ld = sum(2.0 * float(np.sum(np.log(np.real(np.diag(L))))) for L in chols)
+        return t / mu + ld + float(np.sum(np.log(self.A_in @ theta)))
+
     def _chol(self, theta, t):
         if np.any(self.A_in @ theta <= 0):
             return None
         out = []
         for f in self.freqs:
-            F = _margin_matrix(f.Pz, f.Qz, f.z, theta, self.lay)
+            F = f.weight * _margin_matrix(f.Pz, f.Qz, f.z, theta, self.lay)
             F[np.diag_indices_from(F)] -= t
             try:
                 out.append(sla.cholesky(F, lower=True, check_finite=False))
@@ -326,16 +340,16 @@ class _InteriorPoint:
         sg = _Frequency.SIGN
         for f, L in zip(self.freqs, chols):
             G = _inverse_from_cholesky(L)
-            r = f.r
+            r, w = f.r, f.weight  # E_a enters as w E_a
             HG = f.H @ G
             HGH = HG @ f.H.conj().T
             if not self.lay.order:
                 # circle: F = T - r^2 H' T H, E_i = e_i e_i' - r^2 H' e_i e_i' H, so
                 # tr(G E_i G E_j) = |G_ij|^2 - r^2 (|HG_ij|^2 + |HG_ji|^2) + r^4 |HGH'_ij|^2
                 aG, aHG = np.abs(G) ** 2, np.abs(HG) ** 2
-                grad[:p] += np.real(np.diag(G)) - r * r * np.real(np.diag(HGH))
-                hess[:p, :p] -= aG - (r * r) * (aHG + aHG.T) + r ** 4 * np.abs(HGH) ** 2
-                hess[:p, n] += aG.sum(axis=1) - (r * r) * aHG.sum(axis=1)
+                grad[:p] += w * (np.real(np.diag(G)) - r * r * np.real(np.diag(HGH)))
+                hess[:p, :p] -= (w * w) * (aG - (r * r) * (aHG + aHG.T) + r ** 4 * np.abs(HGH) ** 2)
+                hess[:p, n] += w * (aG.sum(axis=1) - (r * r) * aHG.sum(axis=1))
                 grad[n] -= np.real(np.trace(G))
                 hess[n, n] -= aG.sum()
                 continue
@@ -349,15 +363,15 @@ class _InteriorPoint:
             nb = len(f.blocks)
             for A, (alA, r1A, r2A) in enumerate(f.blocks):
                 sA = slice(A * p, (A + 1) * p)
-                grad[sA] += np.real(alA * np.diag(Ms[(r2A, r1A)]))
+                grad[sA] += w * np.real(alA * np.diag(Ms[(r2A, r1A)]))
                 # with t: tr(G^2 E_a) = Re(alpha (R2 G)(R1 G)')_aa
-                hess[sA, n] += np.real(alA * np.sum(UG[r2A] * UG[r1A].conj(), axis=1))
+                hess[sA, n] += w * np.real(alA * np.sum(UG[r2A] * UG[r1A].conj(), axis=1))
                 for B in range(A, nb):
                     alB, r1B, r2B = f.blocks[B]
                     sB = slice(B * p, (B + 1) * p)
                     # -tr(G E_a G E_b)
-                    blk = -0.5 * np.real((alA * alB) * Ms[(r2A, r1B)] * Ms[(r2B, r1A)].T
-                                         + (alA * np.conj(alB)) * Ms[(r2A, r2B)] * Ms[(r1B, r1A)].T)
+                    blk = (-0.5 * w * w) * np.real((alA * alB) * Ms[(r2A, r1B)] * Ms[(r2B, r1A)].T
+                                                   + (alA * np.conj(alB)) * Ms[(r2A, r2B)] * Ms[(r1B, r1A)].T)
                     hess[sA, sB] += blk
                     if B != A:
                         hess[sB, sA] += blk.T
@@ -370,7 +384,7 @@ class _InteriorPoint:
         grad[n] += 1.0 / mu
         return grad, hess
 
-    def run(self, theta, *, target, max_newton=40):
+    def run(self, theta, *, target, max_newton=60):
         """``(theta, t, status, newton)``; status ``"feasible"``, ``"infeasible"`` or ``"stalled"``."""
         lay = self.lay
         p, n = lay.p, lay.size
@@ -384,12 +398,18 @@ class _InteriorPoint:
             theta[p:] = np.maximum(theta[p:], lag)
             if np.any(self.A_in @ theta <= 0):
                 theta[p:] = lag
-        lam = min(float(np.linalg.eigvalsh(_margin_matrix(f.Pz, f.Qz, f.z, theta, lay))[0])
-                  for f in self.freqs)
+        # Weight each frequency by the inverse size of its margin matrix at the start:
+        # the feasible set is the same, and frequencies near a pole of H (whose
+        # margin matrices are large) no longer dominate the barrier's scaling.
+        lam = math.inf
+        for f in self.freqs:
+            ev = np.linalg.eigvalsh(_margin_matrix(f.Pz, f.Qz, f.z, theta, lay))
+            f.weight = 1.0 / max(float(np.abs(ev).max()), 1e-12)
+            lam = min(lam, f.weight * float(ev[0]))
         if lam > target:
             return theta, lam, "feasible", 0
         t = lam - 0.01 * (1.0 + abs(lam))
-        mu = 0.01 / self.nu
+        mu = 1.0 / self.nu  # the weighted margin matrices have norm 1 at the start
         c = np.zeros(n + 1)
         c[:p] = 1.0
         KKT = np.zeros((n + 2, n + 2))
@@ -407,11 +427,15 @@ class _InteriorPoint:
             except np.linalg.LinAlgError:
                 break
             dec = math.sqrt(max(float(step @ (-hess) @ step), 0.0))
-            a = 1.0 if dec < 0.25 else 1.0 / (1.0 + dec)  # damped Newton (self-concordance)
+            # backtracking (Armijo) on the barrier from the full Newton step; a step
+            # that leaves the domain fails its Cholesky factorisation
+            value = self._value(theta, t, mu, chols)
+            slope = float(grad @ step)
+            a = 1.0
             while a > 1e-10:
                 th_n, t_n = theta + a * step[:n], t + a * step[n]
                 chols_n = self._chol(th_n, t_n)
-                if chols_n is not None:
+                if chols_n is not None and self._value(th_n, t_n, mu, chols_n) >= value + 0.01 * a * slope:
                     break
                 a *= 0.5
             else:
@@ -507,7 +531,12 @@ class MultiplierSearch:
                     z = rho * np.exp(1j * w)
                     freqs.append(_Frequency(z, self.freq.matrix(z), self.freq.r, self.order))
                 ip = _InteriorPoint(self.layout, freqs, rho)
-                theta, t, status, steps = ip.run(self.hint, target=target)
+                # start from the best of the last success, the last search's end
+                # point and their midpoint (an infeasible search at a much smaller
+                # rate can end near the boundary of the multiplier set)
+                starts = [self.theta, self.hint, 0.5 * (self.theta + self.hint)]
+                start = max(starts, key=ip.grid_margin)
+                theta, t, status, steps = ip.run(start, target=target)
                 self.n_newton += steps
                 # An infeasible run still moved towards the best multiplier at a
                 # nearby rate: start the next search there.  The coefficients used
@@ -583,16 +612,27 @@ class KYPCertifier:
         margin is positive but short of the required one).  Returns ``(result or None, breakdown)``."""
         from .multipliers import verify_point
 
-        eps_rel = 1e-5
-        for _ in range(3):
+        eps_rel, last = 1e-5, None
+        for _ in range(6):
             P = self._lyapunov(coeffs, rho, eps_rel)
             if P is None:
-                return None, True
-            ok, margins, _, _ = verify_point(P, coeffs, self.A_hat, self.B_hat, self.maps, rho, margin)
-            if ok or not (0 < margins["lmi"] < margin and margins["lyapunov"] >= margin):
                 break
-            eps_rel *= min(1e3, 4.0 * margin / margins["lmi"])
-        return self.verify_or_repair(P, coeffs, self.A_hat, self.B_hat, self.maps, rho, margin), False
+            last = P
+            ok, margins, _, _ = verify_point(P, coeffs, self.A_hat, self.B_hat, self.maps, rho, margin)
+            if ok or not margins["lmi"] > 0:
+                break
+            if margins["lyapunov"] < margin:
+                # Zames-Falb: the minimal solution need not be positive definite
+                # (its constant term is indefinite on the filter states); a larger
+                # eps I raises it
+                eps_rel *= 5.0
+            elif margins["lmi"] < margin:
+                eps_rel *= min(1e3, 4.0 * margin / margins["lmi"])
+            else:
+                break
+        if last is None:
+            return None, True
+        return self.verify_or_repair(last, coeffs, self.A_hat, self.B_hat, self.maps, rho, margin), False
 
     def _record(self, status, t0):
         self.stats.add(status, time.perf_counter() - t0)

@@ -259,7 +259,10 @@ class _Frequency:
 
     def __init__(self, z, H, r, order):
         self.z, self.H, self.r = z, H, r
-        self.weight = 1.0  # the constraint is weight * F_theta >= t I (same feasible set)
+        # The constraint is weight * F_theta >= t I: the same feasible set, but
+        # frequencies near a pole of H (where F is large) no longer dominate the
+        # barrier's scaling; F's size is about ||P_z|| ||Q_z|| <= (1 + r ||H||)^2.
+        self.weight = 1.0 / (1.0 + r * float(np.linalg.norm(H, 2))) ** 2
         I = np.eye(H.shape[0])
         self.Pz, self.Qz = r * H - I, r * H + I
         self.blocks = [(-1.0 + 0j, "P", "Q")]
@@ -398,14 +401,7 @@ class _InteriorPoint:
             theta[p:] = np.maximum(theta[p:], lag)
             if np.any(self.A_in @ theta <= 0):
                 theta[p:] = lag
-        # Weight each frequency by the inverse size of its margin matrix at the start:
-        # the feasible set is the same, and frequencies near a pole of H (whose
-        # margin matrices are large) no longer dominate the barrier's scaling.
-        lam = math.inf
-        for f in self.freqs:
-            ev = np.linalg.eigvalsh(_margin_matrix(f.Pz, f.Qz, f.z, theta, lay))
-            f.weight = 1.0 / max(float(np.abs(ev).max()), 1e-12)
-            lam = min(lam, f.weight * float(ev[0]))
+        lam = self.grid_margin(theta)
         if lam > target:
             return theta, lam, "feasible", 0
         t = lam - 0.01 * (1.0 + abs(lam))
@@ -536,7 +532,12 @@ class MultiplierSearch:
                 # rate can end near the boundary of the multiplier set)
                 starts = [self.theta, self.hint, 0.5 * (self.theta + self.hint)]
                 start = max(starts, key=ip.grid_margin)
-                theta, t, status, steps = ip.run(start, target=target)
+                # Zames-Falb: aim for a margin well inside the FDI (a barely feasible
+                # multiplier tends to leave the minimal Riccati solution indefinite)
+                goal = target if not self.order else max(target, 0.02)
+                theta, t, status, steps = ip.run(start, target=goal)
+                if status != "feasible" and t > target:
+                    status = "feasible"
                 self.n_newton += steps
                 # An infeasible run still moved towards the best multiplier at a
                 # nearby rate: start the next search there.  The coefficients used
@@ -596,6 +597,7 @@ class KYPCertifier:
             self.search.theta[:p] = start.search.theta[:p]
             self.search.hint = self.search.theta
             self.search.critical = list(start.search.critical)
+        self.start_theta = self.search.theta.copy()
         self.n_riccati = 0
         self.riccati_time = 0.0
 
@@ -656,12 +658,18 @@ class KYPCertifier:
             return None
         lay = self.search.layout
         res, breakdown = self._certify_at(lay.coefficients(self.search.theta, rho), rho, margin)
-        if breakdown or (res is not None and res["rho"] > rho):
+        # If the coefficients carried over do not certify rho, search new ones, warm-started;
+        # if that fails too, once more from the starting coefficients (the warm start
+        # can sit in a corner of the multiplier set that suited a different rate).
+        for start in ("warm", "cold"):
+            if not (breakdown or res is None or res["rho"] > rho):
+                break
+            if start == "cold":
+                self.search.theta = self.search.hint = self.start_theta.copy()
             theta = self.search.search(rho)
             if theta is None:
-                self._record("no multiplier found", t0)
-                return res
-            res2, _ = self._certify_at(lay.coefficients(theta, rho), rho, margin)
+                continue
+            res2, breakdown = self._certify_at(lay.coefficients(theta, rho), rho, margin)
             if res2 is not None and (res is None or res2["rho"] < res["rho"]):
                 res = res2
         status = "riccati" if res is not None else "not verified"

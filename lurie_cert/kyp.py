@@ -387,7 +387,7 @@ class _InteriorPoint:
         grad[n] += 1.0 / mu
         return grad, hess
 
-    def run(self, theta, *, target, max_newton=60):
+    def run(self, theta, *, target, max_newton=50):
         """``(theta, t, status, newton)``; status ``"feasible"``, ``"infeasible"`` or ``"stalled"``."""
         lay = self.lay
         p, n = lay.p, lay.size
@@ -404,8 +404,10 @@ class _InteriorPoint:
         lam = self.grid_margin(theta)
         if lam > target:
             return theta, lam, "feasible", 0
+        # start 1% of the margin's scale below the smallest eigenvalue, with mu such that
+        # the gap mu nu of the central point matches that distance
         t = lam - 0.01 * (1.0 + abs(lam))
-        mu = 1.0 / self.nu  # the weighted margin matrices have norm 1 at the start
+        mu = (lam - t) / self.nu
         c = np.zeros(n + 1)
         c[:p] = 1.0
         KKT = np.zeros((n + 2, n + 2))
@@ -413,13 +415,19 @@ class _InteriorPoint:
         KKT[n + 1, :n + 1] = c
         chols = self._chol(theta, t)
         best = (theta, lam)
+        centred_at = 0
         for newton in range(1, max_newton + 1):
             if chols is None:
                 break
             grad, hess = self.derivatives(theta, t, mu, chols)
+            # Newton step with the normalisation as an equality; the KKT system is
+            # scaled symmetrically by its diagonal (the t entry is ~ 1/gap^2 larger)
             KKT[:n + 1, :n + 1] = -hess
+            sc = np.ones(n + 2)
+            sc[:n + 1] = 1.0 / np.sqrt(np.maximum(np.diag(KKT)[:n + 1], 1e-300))
             try:
-                step = np.linalg.solve(KKT, np.concatenate([grad, [0.0]]))[:n + 1]
+                step = sc[:n + 1] * np.linalg.solve(sc[:, None] * KKT * sc[None, :],
+                                                    sc * np.concatenate([grad, [0.0]]))[:n + 1]
             except np.linalg.LinAlgError:
                 break
             dec = math.sqrt(max(float(step @ (-hess) @ step), 0.0))
@@ -441,10 +449,16 @@ class _InteriorPoint:
                 best = (theta, t)
             if t > target:
                 return theta, t, "feasible", newton
+            # Near the central path (small decrement) t* <= t + mu (nu + sqrt(nu) + 1);
+            # a centring that drags on (Newton's damped phase) with that bound already
+            # below the target is taken as infeasible too: this only steers the search,
+            # it certifies nothing.
+            gap_ok = t + mu * (self.nu + math.sqrt(self.nu) + 1.0) < target
+            if gap_ok and (dec < 2.0 or newton - centred_at > 10):
+                return best[0], best[1], "infeasible", newton
             if dec < 1.0:
-                if t + mu * (self.nu + math.sqrt(self.nu) + 1.0) < target:
-                    return best[0], best[1], "infeasible", newton
                 mu *= 0.1
+                centred_at = newton
         return best[0], best[1], "stalled", max_newton
 
 
@@ -470,6 +484,7 @@ class MultiplierSearch:
         self.n_grid, self.n_sweep = n_grid, n_sweep
         self.theta = self.layout.initial()
         self.hint = self.theta
+        self.last_status = None
         self.critical = []
         self.n_eval = 0
         self.n_newton = 0
@@ -543,6 +558,7 @@ class MultiplierSearch:
                 # nearby rate: start the next search there.  The coefficients used
                 # for certificates change only on success.
                 self.hint = theta
+                self.last_status = status
                 if status != "feasible":
                     return None
                 g, worst = self.sweep(rho, theta)
@@ -665,7 +681,13 @@ class KYPCertifier:
             if not (breakdown or res is None or res["rho"] > rho):
                 break
             if start == "cold":
+                # an infeasible grid problem is infeasible from any start (it is convex),
+                # and a warm start that was the starting point needs no second run
+                if self.search.last_status == "infeasible" or was_start:
+                    break
                 self.search.theta = self.search.hint = self.start_theta.copy()
+            was_start = (np.array_equal(self.search.theta, self.start_theta)
+                         and np.array_equal(self.search.hint, self.start_theta))
             theta = self.search.search(rho)
             if theta is None:
                 continue

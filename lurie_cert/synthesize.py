@@ -221,6 +221,41 @@ class _GainSDP:
         return res
 
 
+def _scaled_diagonal_gain(D):
+    """A diagonal gain from the minimum-condition-number scaling of ``M = I - D``, and its bound.
+
+    With ``K = I - Omega`` diagonal, the vertices ``phi = 0`` and ``phi = identity``
+    of the slope class give ``K`` and ``I - Omega M``, so every certified rate is
+    at least ``max(max_i |1 - omega_i|, rho(I - Omega M))``, and ``Omega M`` is
+    similar to ``Omega^1/2 M Omega^1/2``.  Minimising the second term over
+    ``Omega`` is the minimum-condition-number scaling ``S`` (DESIGN-NOTES
+    section 4: ``F <= M <= kappa F`` with ``F`` diagonal); ``Omega = c S^2`` with
+    the scalar ``c`` minimising the larger of the two terms (a convex piecewise
+    linear function of ``c``, minimised at a crossing).  Returns ``(K, bound)``,
+    or ``(None, inf)`` when ``M`` is not positive definite.
+    """
+    from .network import scaling_vector
+
+    M = np.eye(D.shape[0]) - 0.5 * (D + D.T)
+    try:
+        s = scaling_vector(M, "auto")
+    except InputError:
+        return None, np.inf
+    mu = np.linalg.eigvalsh(s[:, None] * M * s[None, :])
+    if mu[0] <= 0:
+        return None, np.inf
+    d = s * s
+    pts = np.array([mu[0], mu[-1], d.min(), d.max()])
+    # |1 - c a| = |1 - c b| at c = 2 / (a + b); each |1 - c a| vanishes at 1 / a
+    cands = np.concatenate([2.0 / (pts[:, None] + pts[None, :]).ravel(), 1.0 / pts])
+
+    def bound(c):
+        return max(abs(1 - c * mu[0]), abs(1 - c * mu[-1]), float(np.abs(1 - c * d).max()))
+
+    c = min(cands, key=bound)
+    return np.diag(1.0 - c * d), bound(c)
+
+
 def _synthesize_iv(D, structure, multiplier, fir_order, solver, rho_tol, margin, max_iter, progress):
     D = _as_matrix(D, "D")
     if D.shape[0] != D.shape[1]:
@@ -280,7 +315,9 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
     n = D.shape[0]
     stats = _Stats(solver_name)
     history = []
-    opts = {"solver": solver_name, "rho_tol": rho_tol, "margin": margin}
+    # Certificates of candidate gains: "auto" picks Clarabel for small problems and
+    # the KYP/Riccati path beyond (lurie_cert.kyp); an explicit SDP solver is kept.
+    opts = {"solver": solver, "rho_tol": rho_tol, "margin": margin}
 
     circle = Multiplier("circle", 0)
 
@@ -340,11 +377,20 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
         history.append({"step": label, "rate": cc.rate})
         if cc.certified:
             closed = (Kc, cc)
+        if structure == "diagonal":
+            Kd, bound = _scaled_diagonal_gain(D)
+            # Worth a certificate only if its two-vertex lower bound beats the scalar gain.
+            if Kd is not None and (closed is None or bound < closed[1].rate - rho_tol):
+                cd = certify(Kd, mult if mult.order else circle)
+                history.append({"step": "diagonal gain of the minimum-condition scaling", "rate": cd.rate})
+                if cd.certified and (closed is None or cd.rate < closed[1].rate):
+                    closed = (Kd, cd)
         # Full K: the closed form is the optimum of the circle synthesis (it
         # matches the Z = P K SDP; its rate equals its own vertex lower bound).
         # Scalar K: exact optimum over k.  Diagonal K: the SDP may improve on
         # the scalar closed form, for small problems only.
         if closed is not None and (structure != "diagonal" or n > _SDP_DIAGONAL_MAX):
+            Kc, cc = closed
             return Synthesis(True, cc.rate, cc.lower_bound, Kc, cc, structure, tuple(history), None,
                              stats.as_dict())
 

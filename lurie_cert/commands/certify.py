@@ -14,7 +14,10 @@ def add_certificate_options(p, *, gain=True):
     p.add_argument("--formulation", choices=("paper", "merged"), default="merged")
     p.add_argument("--scaling", choices=("none", "jacobi", "auto"), default="auto",
                    help="row scaling of the units (default auto: never worse than jacobi)")
-    p.add_argument("--solver", choices=("auto", "clarabel", "scs"), default="auto")
+    p.add_argument("--solver", choices=("auto", "clarabel", "scs", "riccati"), default="auto",
+                   help="auto: Clarabel up to 16 units, beyond them the KYP/Riccati path (riccati: "
+                        "multipliers searched in the frequency domain, P from a Riccati equation, "
+                        "verified like an SDP's point); scs/clarabel force the SDP")
 
 
 def register(sub):

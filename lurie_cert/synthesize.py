@@ -8,10 +8,14 @@ dynamics ``e+ = K e + (I - K) D phi~(e)`` with ``phi~`` slope-restricted in
 * ``structure="full"``, circle: the change of variables ``Z = P K`` makes
   (LMI) linear in ``(P, Z, T)`` (DESIGN-NOTES section 5):
   ``P [A B] = [Z, (P - Z) D]``.  Bisect on ``rho``; ``K = P^-1 Z``.
-* ``structure="diagonal"``: the same with ``P`` and ``Z`` diagonal (then
-  ``K = P^-1 Z`` is diagonal) -- a restriction, so sound -- followed by
-  alternation: a P-step (certify the current ``K`` with a full ``P``) and a
-  K-step (``P`` fixed, (LMI) linear in ``(K, T)``).
+* ``structure="diagonal"``: two closed-form candidates, the best ``k I``
+  and the diagonal gain of the minimum-condition-number scaling
+  (:func:`_scaled_diagonal_gain`, which minimises the two-vertex lower bound
+  over diagonal gains), certified like any gain; up to 16 units also the
+  SDP with ``P`` and ``Z`` diagonal (then ``K = P^-1 Z`` is diagonal) -- a
+  restriction, so sound -- followed by alternation: a P-step (certify the
+  current ``K`` with a full ``P``) and a K-step (``P`` fixed, (LMI) linear
+  in ``(K, T)``).
 * ``structure="scalar"`` (``K = k I``): alternation from ``K = 0``.
 * ``multiplier="zames-falb"``: start from the circle result; with a
   block-diagonal ``P = blkdiag(P_x, P_psi)`` the Zames-Falb (LMI) is still
@@ -20,8 +24,8 @@ dynamics ``e+ = K e + (I - K) D phi~(e)`` with ``phi~`` slope-restricted in
   circle gain is kept if Zames-Falb does not do better, so it is never worse.
 
 Every step is verified like a certificate, and the returned ``K`` is
-re-certified by :func:`lurie_cert.certify.certify_rate`; that rate is the
-one reported.
+re-certified by :func:`lurie_cert.certify.certify_rate` (beyond 16 units by
+its KYP/Riccati path, :mod:`lurie_cert.kyp`); that rate is the one reported.
 """
 
 from __future__ import annotations
@@ -51,7 +55,10 @@ from .multipliers import Multiplier, MultiplierVariables, augment, lmi_expressio
 __all__ = ["Synthesis", "synthesize_gain"]
 
 _STRUCTURES = ("full", "diagonal", "scalar")
-_SDP_DIAGONAL_MAX = 30  # beyond this many units, diagonal K is the scalar closed form
+#: Beyond this many units a diagonal K comes from the closed forms (best k I, the diagonal gain of
+#: the minimum-condition scaling) certified by the KYP path, without the SDP alternation (Clarabel
+#: up to here; an SCS alternation took over a minute at 20 units).
+_SDP_DIAGONAL_MAX = 16
 
 
 @dataclass(frozen=True)
@@ -300,10 +307,11 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
         Called with one-line strings.
     closed_form : bool, optional
         For symmetric D, start from the closed forms of
-        :mod:`lurie_cert.spectral` (full: ``K = I - 2(2I - D)^-1``; scalar and
-        diagonal: the best ``k I``), which are certified and returned
-        without SDPs except for a diagonal structure on small problems.
-        False forces the SDP synthesis.
+        :mod:`lurie_cert.spectral` (full: ``K = I - 2(2I - D)^-1``; scalar:
+        the best ``k I``; diagonal: the better certified of the best ``k I``
+        and the diagonal gain of the minimum-condition scaling), which are
+        certified and returned without synthesis SDPs except for a diagonal
+        structure up to 16 units.  False forces the SDP synthesis.
 
     Returns
     -------

@@ -1,22 +1,36 @@
-"""Benchmark: time and peak memory of certify_rate / synthesize_gain vs unit count.
+"""Benchmark: certificates at scale -- time and peak memory of certify / synthesize vs unit count.
 
-Each case runs in its own subprocess (so ``ru_maxrss`` is that case's peak
-resident memory) on the network error dynamics of a random input-constrained
-MPC with Jacobi scaling (``tests/_lurie_helpers.random_mpc_D``):
+Problems (issue 11): random 4-state MPC problems with input bounds only
+(``A`` random with spectral radius 0.8, ``B`` random, ``Q = I``, ``R = 10 I``,
+DARE terminal cost, ``|u| <= 1``), ``m`` inputs over a horizon ``N`` with
+``units = m N`` merged units (``m = 4``; ``m = 2`` when 4 does not divide the
+units), Jacobi scaling.  The gain is ``K = K* + Delta``: the optimal gain
+``K* = I - 2 (2I - D)^-1`` of :mod:`lurie_cert.spectral` plus a random
+matrix of spectral norm 0.02, so it does not commute with ``D`` and no
+closed form applies.
 
-* ``certify K=0``:   circle rate of ``e+ = D phi~(e)`` (closed form, verified);
-* ``certify K=kI``:  circle rate with the scalar gain ``K = 0.2 I`` (closed form);
-* ``synthesize``:    full-K circle synthesis (closed form K*, re-certified);
-* ``certify K=diag (SDP)``: a diagonal gain that does not commute with D, so
-  the certificate needs the SDP (Schur form, SCS above 16 units);
-* ``certify K=0 (SDP forced)``: the same system as ``certify K=0`` through the
-  SDP (``closed_form=False``), to show what the closed form saves.
+Cases, each in its own subprocess (wall time measured around it, peak
+resident memory from ``os.wait4``'s rusage of that child):
+
+* ``certify (riccati)``: ``certify_rate`` with ``solver="riccati"``, the
+  KYP/Riccati path of :mod:`lurie_cert.kyp` (what ``"auto"`` uses beyond 16
+  units);
+* ``certify (clarabel SDP)`` and ``certify (scs SDP)``: the same system
+  through the SDP in Schur form (the interior-point and the first-order
+  solver), where they finish within the timeout;
+* ``CLI certify``: ``lurie-cert certify PROBLEM --scaling jacobi --gain K.npy --json``,
+  the whole command (import, network, vertex bound, certificate, simulation);
+* ``CLI synthesize diagonal``: ``lurie-cert synthesize PROBLEM --structure diagonal --json``
+  (default ``--scaling auto``: Jacobi and the minimum-condition scaling).
 
 Usage::
 
-    python reports/bench_sdp.py [--units 10 20 40 100 200] [--timeout 900]
+    python reports/bench_sdp.py [--units 50 100 200 400] [--anchor-units 10 12]
+                                [--sdp-max 50] [--timeout 900]
 
-Writes ``reports/bench_sdp.md`` and ``reports/bench_sdp.png``.
+Writes ``reports/bench_sdp.md`` and ``reports/bench_sdp.png``; raw results
+go to ``reports/bench_sdp.json`` (one object per case) so that the report
+can be re-rendered with ``--render``.
 """
 
 import argparse
@@ -24,75 +38,188 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
+sys.path.insert(0, ROOT)
 
-CHILD = r"""
-import json, resource, sys, time
-sys.path.insert(0, {root!r}); sys.path.insert(0, {tests!r})
+PERTURBATION = 0.02
+SEED = 0
+
+API_CHILD = r"""
+import json, sys, time
+sys.path.insert(0, {root!r})
 import numpy as np
-from _lurie_helpers import random_mpc_D
+from lurie_cert.io import load_problem
+from lurie_cert.network import implicit_network
 from lurie_cert.lurie import LurieSystem
 from lurie_cert.certify import certify_rate
-from lurie_cert.synthesize import synthesize_gain
-units, case = {units}, {case!r}
-D = random_mpc_D(units)
+net = implicit_network(load_problem({problem!r}), scaling="jacobi")
+K = np.load({gain!r})
 t0 = time.perf_counter()
-if case == "synthesize":
-    r = synthesize_gain(D)
-    out = dict(rate=r.rate, lower_bound=r.lower_bound, solver=r.certificate.solver["name"],
-               n_solves=r.solver["n_solves"] + r.certificate.solver["n_solves"])
-else:
-    forced = case.endswith("(SDP forced)")
-    if case.startswith("certify K=diag"):
-        K = np.diag(np.linspace(-0.1, 0.2, units))
-    else:
-        K = 0.0 if case.startswith("certify K=0") else 0.2
-    c = certify_rate(LurieSystem.from_network_error(K, D), closed_form=not forced)
-    out = dict(rate=c.rate, lower_bound=c.lower_bound, solver=c.solver["name"], n_solves=c.solver["n_solves"])
-out["seconds"] = time.perf_counter() - t0
-out["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-print("RESULT " + json.dumps(out))
+c = certify_rate(LurieSystem.from_network_error(K, net.D), solver={solver!r})
+out = dict(seconds=time.perf_counter() - t0, rate=c.rate, lower_bound=c.lower_bound, solver=c.solver,
+           certified=bool(c.certified), margins=c.margins)
+print("RESULT " + json.dumps(out, default=float))
 """
 
-CASES = ("certify K=0", "certify K=kI", "synthesize", "certify K=diag (SDP)", "certify K=0 (SDP forced)")
+
+def plant(n_inputs, *, seed=SEED, n_states=4, radius=0.8):
+    """The random plant of ``tests/_lurie_helpers.random_mpc_D`` (same seed, same draws)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(n_states, n_states))
+    A *= radius / np.max(np.abs(np.linalg.eigvals(A)))
+    B = rng.normal(size=(n_states, n_inputs))
+    return A, B
 
 
-def run_case(units, case, timeout):
-    code = CHILD.format(root=ROOT, tests=os.path.join(ROOT, "tests"), units=units, case=case)
+def write_case_files(units, folder):
+    """The problem file and the gain ``K* + Delta`` for ``units``; returns their paths."""
+    import numpy as np
+
+    from lurie_cert.io import load_problem
+    from lurie_cert.network import implicit_network
+    from lurie_cert.spectral import optimal_gain
+
+    m = 4 if units % 4 == 0 else 2
+    A, B = plant(m)
+
+    def mat(M):
+        return "[" + ", ".join("[" + ", ".join(repr(float(x)) for x in row) + "]" for row in M) + "]"
+
+    def vec(v):
+        return "[" + ", ".join(repr(float(x)) for x in v) + "]"
+
+    path = os.path.join(folder, f"random{units}.toml")
+    with open(path, "w") as fh:
+        fh.write(f"# random 4-state plant, {m} inputs, N = {units // m}, input bounds only ({units} units)\n"
+                 f"[system]\nA = {mat(A)}\nB = {mat(B)}\n\n[cost]\nQ = {mat(np.eye(4))}\n"
+                 f"R = {mat(10.0 * np.eye(m))}\n\n[horizon]\nN = {units // m}\n\n"
+                 f"[constraints]\nu_min = {vec(-np.ones(m))}\nu_max = {vec(np.ones(m))}\n")
+    net = implicit_network(load_problem(path), scaling="jacobi")
+    if net.n_units != units:
+        raise RuntimeError(f"expected {units} units, the network has {net.n_units}")
+    G = np.random.default_rng(1).normal(size=(units, units))
+    K = optimal_gain(net.D)[0] + PERTURBATION * G / np.linalg.norm(G, 2)
+    gain = os.path.join(folder, f"gain{units}.npy")
+    np.save(gain, K)
+    return path, gain
+
+
+def run_child(argv, timeout):
+    """Run ``argv``; return ``(returncode, stdout, stderr, wall seconds, peak RSS MB)`` or a timeout."""
     t0 = time.perf_counter()
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(argv, stdout=out, stderr=err, env=env, cwd=ROOT)
+        deadline = t0 + timeout
+        while True:
+            pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                break
+            if time.perf_counter() > deadline:
+                proc.kill()
+                _, status, usage = os.wait4(proc.pid, 0)
+                return None, "", f"timeout after {timeout:.0f} s", time.perf_counter() - t0, usage.ru_maxrss / 1024
+            time.sleep(0.05)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        out.seek(0)
+        err.seek(0)
+        return proc.returncode, out.read(), err.read(), time.perf_counter() - t0, usage.ru_maxrss / 1024
+
+
+def run_case(units, case, files, timeout):
+    problem, gain = files
+    row = {"units": units, "case": case}
+    if case.startswith("certify ("):
+        solver = {"certify (riccati)": "riccati", "certify (clarabel SDP)": "clarabel",
+                  "certify (scs SDP)": "scs"}[case]
+        code = API_CHILD.format(root=ROOT, problem=problem, gain=gain, solver=solver)
+        rc, out, err, wall, mb = run_child([sys.executable, "-c", code], timeout)
+        row.update(wall=wall, peak_mb=mb)
+        res = [json.loads(line[7:]) for line in out.splitlines() if line.startswith("RESULT ")]
+        if not res:
+            row["error"] = (err.strip().splitlines() or ["no output"])[-1][:120]
+            return row
+        r = res[0]
+        row.update(seconds=r["seconds"], rate=r["rate"], lower_bound=r["lower_bound"],
+                   solver=r["solver"]["name"], n_solves=r["solver"]["n_solves"], certified=r["certified"])
+        return row
+    cli = [sys.executable, "-m", "lurie_cert.cli"]
+    if case == "CLI certify":
+        argv = cli + ["certify", problem, "--scaling", "jacobi", "--gain", gain, "--json"]
+    else:
+        argv = cli + ["synthesize", problem, "--structure", "diagonal", "--json"]
+    rc, out, err, wall, mb = run_child(argv, timeout)
+    row.update(wall=wall, peak_mb=mb, seconds=wall)
+    if rc is None:
+        row["error"] = err
+        return row
     try:
-        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
-    except subprocess.TimeoutExpired:
-        return {"units": units, "case": case, "error": f"timeout after {timeout} s"}
-    for line in proc.stdout.splitlines():
-        if line.startswith("RESULT "):
-            res = json.loads(line[7:])
-            res.update(units=units, case=case, wall=time.perf_counter() - t0)
-            return res
-    return {"units": units, "case": case, "error": (proc.stderr.strip().splitlines() or ["no output"])[-1]}
+        data = json.loads(out)
+    except ValueError:
+        row["error"] = (err.strip().splitlines() or ["no output"])[-1][:120]
+        return row
+    cert = data.get("certificate", data)
+    row.update(rate=data.get("rate"), lower_bound=data.get("lower_bound"), exit=rc,
+               solver=(cert.get("solver") or {}).get("name"), n_solves=(cert.get("solver") or {}).get("n_solves"),
+               certified=bool(data.get("certified")))
+    return row
 
 
-def write_report(results, path_md, path_png):
-    lines = ["# SDP benchmark (certify / synthesize vs units)", "",
-             "Generated by `python reports/bench_sdp.py`; each case in its own subprocess on this machine "
-             f"({os.cpu_count()} cores). Network error dynamics of a random input-constrained MPC "
-             "(4 states, 4 inputs, Q = I, R = 10 I, DARE terminal cost, Jacobi-scaled merged units).", "",
-             "Gains that are diagonal in the eigenbasis of the symmetric D (K = 0, K = kI and the optimal "
-             "K* = I - 2(2I - D)^-1) are certified in closed form (`lurie_cert.spectral`, verified in numpy, "
-             "equal to the vertex lower bound); any other gain goes through the SDP in Schur form. The "
-             "'SDP forced' rows show the SDP on the K = 0 system for comparison.", "",
-             "| units | case | solver | solves | time (s) | peak memory (MB) | rate | lower bound |",
-             "|---|---|---|---|---|---|---|---|"]
+def _fmt(v, spec):
+    return "-" if v is None else format(v, spec)
+
+
+def write_report(results, meta, path_md, path_png):
+    sdp = {}
+    for r in results:
+        if r["case"] in ("certify (clarabel SDP)", "certify (scs SDP)") and r.get("rate") is not None:
+            sdp.setdefault(r["units"], (r["case"].split("(")[1].split()[0], r["rate"]))
+            if r["case"] == "certify (clarabel SDP)":
+                sdp[r["units"]] = ("clarabel", r["rate"])
+    lines = [
+        "# Certificates at scale (issue 11): certify and synthesize vs units", "",
+        f"Generated by `python reports/bench_sdp.py {meta['argv']}` on {meta['date']} "
+        f"({meta['cores']} cores, shared; load average {meta['load']} at the start). Each case ran in its own "
+        "subprocess with one BLAS thread; *wall* is the whole subprocess (interpreter start and imports "
+        "included), *inside* the timed call alone (for the CLI rows the two are the same), *peak* the "
+        "child's maximum resident set size.", "",
+        "Problems: random 4-state MPC, input bounds only, 4 inputs (2 for 50 units) over the horizon "
+        "that gives the unit count, Jacobi-scaled merged units. Gain K = K* + Delta, K* = I - 2(2I - D)^-1 "
+        f"and ||Delta||_2 = {PERTURBATION} (random, seed 1): it does not commute with D, so no closed "
+        "form applies.", "",
+        "`riccati` is `certify_rate(solver='riccati')` (what 'auto' picks above 16 units): the KYP path of `lurie_cert.kyp` "
+        "(multipliers searched in the frequency domain by a log-barrier method, P from one Riccati "
+        "equation per rate by the doubling algorithm, every point re-verified by "
+        "`multipliers.verify_point`). The SDP rows are the same bisection with the Schur-form LMI in "
+        "CVXPY (Clarabel: interior point; SCS: first order). *vs SDP* is the riccati rate minus the "
+        "SDP's rate at the same size (Clarabel where it finished, else SCS). The lower bound is the "
+        "vertex bound (`vertex_lower_bound`); no certified rate can be below it.", "",
+        "| units | case | solver | solves | inside (s) | wall (s) | peak (MB) | rate | lower bound | vs SDP |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in results:
         if "error" in r:
-            lines.append(f"| {r['units']} | {r['case']} | - | - | {r['error']} | - | - | - |")
+            lines.append(f"| {r['units']} | {r['case']} | - | - | - | {_fmt(r.get('wall'), '.1f')} | "
+                         f"{_fmt(r.get('peak_mb'), '.0f')} | {r['error']} | - | - |")
             continue
-        rate = "not certified" if r["rate"] is None else f"{r['rate']:.5f}"
-        lines.append(f"| {r['units']} | {r['case']} | {r['solver']} | {r['n_solves']} | {r['seconds']:.1f} | "
-                     f"{r['peak_mb']:.0f} | {rate} | {r['lower_bound']:.5f} |")
+        rate = "not certified" if r.get("rate") is None else f"{r['rate']:.5f}"
+        vs = "-"
+        if r["case"] in ("certify (riccati)", "CLI certify") and r.get("rate") is not None and r["units"] in sdp:
+            vs = f"{r['rate'] - sdp[r['units']][1]:+.1e} ({sdp[r['units']][0]})"
+        lines.append(f"| {r['units']} | {r['case']} | {r.get('solver') or '-'} | {_fmt(r.get('n_solves'), 'd')} | "
+                     f"{_fmt(r.get('seconds'), '.1f')} | {_fmt(r.get('wall'), '.1f')} | {_fmt(r.get('peak_mb'), '.0f')} | "
+                     f"{rate} | {_fmt(r.get('lower_bound'), '.5f')} | {vs} |")
+    lines += ["", "Targets (issue 11, benchmarks): certify with a non-commuting gain at most 5 s at 100 units, "
+              "30 s at 200, 180 s at 400, each under 2 GB, the rate within 1e-3 of the SDP's where that "
+              "finishes; synthesize --structure diagonal at most 60 s at 200 units.", ""]
+    if meta.get("note"):
+        lines += [meta["note"], ""]
     with open(path_md, "w") as fh:
         fh.write("\n".join(lines) + "\n")
     try:
@@ -101,15 +228,22 @@ def write_report(results, path_md, path_png):
         import matplotlib.pyplot as plt
     except ImportError:
         return
-    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
-    for case in CASES:
-        rs = [r for r in results if r["case"] == case and "error" not in r]
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    cases = []
+    for r in results:
+        if r["case"] not in cases:
+            cases.append(r["case"])
+    for case in cases:
+        rs = sorted((r for r in results if r["case"] == case and "error" not in r), key=lambda r: r["units"])
         if rs:
-            ax1.plot([r["units"] for r in rs], [r["seconds"] for r in rs], "o-", label=case)
+            ax1.plot([r["units"] for r in rs], [r["wall"] for r in rs], "o-", label=case)
             ax2.plot([r["units"] for r in rs], [r["peak_mb"] for r in rs], "o-", label=case)
-    ax1.set(xlabel="units", ylabel="time (s)", xscale="log", yscale="log", title="time")
-    ax2.set(xlabel="units", ylabel="peak RSS (MB)", xscale="log", title="memory")
-    ax1.legend()
+    for u, t in ((100, 5), (200, 30), (400, 180)):
+        ax1.plot([u], [t], "k_", markersize=14)
+    ax1.set(xlabel="units", ylabel="wall time (s)", xscale="log", yscale="log",
+            title="time (black dashes: certify targets)")
+    ax2.set(xlabel="units", ylabel="peak RSS (MB)", xscale="log", yscale="log", title="peak memory")
+    ax1.legend(fontsize=8)
     ax1.grid(True, which="both", alpha=0.3)
     ax2.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
@@ -118,18 +252,39 @@ def write_report(results, path_md, path_png):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--units", type=int, nargs="+", default=[10, 20, 40, 100, 200])
-    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
+    ap.add_argument("--units", type=int, nargs="+", default=[50, 100, 200, 400])
+    ap.add_argument("--anchor-units", type=int, nargs="*", default=[12],
+                    help="sizes at which the interior-point SDP (Clarabel) is run as the reference")
+    ap.add_argument("--sdp-max", type=int, default=50, help="largest size at which SCS is tried")
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--out", default=os.path.join(HERE, "bench_sdp"))
+    ap.add_argument("--render", action="store_true", help="re-render the report from the .json file")
+    ap.add_argument("--note", default="")
     args = ap.parse_args(argv)
+    if args.render:
+        with open(args.out + ".json") as fh:
+            saved = json.load(fh)
+        write_report(saved["results"], saved["meta"], args.out + ".md", args.out + ".png")
+        return 0
+    meta = {"argv": " ".join(argv if argv is not None else sys.argv[1:]),
+            "date": time.strftime("%Y-%m-%d"), "cores": os.cpu_count(),
+            "load": " ".join(f"{x:.1f}" for x in os.getloadavg()), "note": args.note}
+    plan = [(u, c) for u in args.anchor_units for c in ("certify (riccati)", "certify (clarabel SDP)")]
+    for u in args.units:
+        plan.append((u, "certify (riccati)"))
+        if u <= args.sdp_max:
+            plan.append((u, "certify (scs SDP)"))
+        plan += [(u, "CLI certify"), (u, "CLI synthesize diagonal")]
     results = []
-    for units in args.units:
-        for case in args.cases:
-            r = run_case(units, case, args.timeout)
+    with tempfile.TemporaryDirectory() as folder:
+        files = {u: write_case_files(u, folder) for u in sorted({u for u, _ in plan})}
+        for units, case in plan:
+            r = run_case(units, case, files[units], args.timeout)
             results.append(r)
             print(json.dumps(r), file=sys.stderr, flush=True)
-            write_report(results, args.out + ".md", args.out + ".png")
+            with open(args.out + ".json", "w") as fh:
+                json.dump({"meta": meta, "results": results}, fh, indent=1)
+            write_report(results, meta, args.out + ".md", args.out + ".png")
     return 0
 
 

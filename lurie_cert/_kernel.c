@@ -1,56 +1,43 @@
-/* Batched certified evaluation of an unrolled lurie-cert network.
+/* Batched evaluation of a lurie-cert network: certified early exit and verified polish.
  *
- * The same mathematics as the reference loop in tests/test_fasteval.py:
+ * The same steps as the numpy backend of lurie_cert/fasteval.py (the reference):
  *
  *     zeta = x C1 + c0,  v_0 = 0,
  *     s_j   = v_j - clip(v_j, lo(x), hi(x))              (dead zone)
  *     v_j+1 = v_j A1 + s_j B1 + zeta                     (A1 = K', B1 = ((I-K) D)')
  *     b_j+1 = factor ||(v_j+1 - v_j) R||,  R = P^(1/2)   (a posteriori, DESIGN-NOTES 5)
  *
- * A state stops at the first layer with b <= tol, never past `depth`;
- * u = Yf x + Wf s(v_J) is formed in double.  REAL is the arithmetic of the
- * layers (double, or float for --float32); thresholds are formed in double
- * and rounded to REAL, as the numpy reference does.
+ * A state stops at the first layer with b <= tol (certified networks), or
+ * when the verified polish (lurie_cert/polish.py) certifies a point within
+ * tol; it never runs past `depth`.  The polish is tried from layer pfirst,
+ * every pevery layers, when the units' active set differs from the last one
+ * tried: it solves the fixed point on that set (a Cholesky factorisation of
+ * (I - D)_AA), certifies the point by its duality gap, and takes up to
+ * psteps active-set steps (the pattern of D sigma + zeta).  The first move
+ * is clipped onto the input bounds.
  *
- * Speed: LW states run side by side in SIMD lanes (the layer is a chain of
- * dependent multiply-adds per state, so lanes across states are what fill
- * the vector units); a lane whose state exits is refilled with the next
- * state at once.  ||d R||^2 = d'Pd = ||L'd||^2 with P = L L' (Cholesky,
- * triangular: half the work), and it is computed only when the cheap lower
- * bound lambda_min(P) ||d||^2 cannot already rule the exit out (the margin
- * `cheap` is set by the caller to absorb rounding), so the exit decisions
- * are those of the reference.
+ * Speed: LW states run side by side in SIMD lanes for the layers (a layer is
+ * a chain of dependent multiply-adds per state, so lanes across states are
+ * what fill the vector units); a lane whose state exits is refilled with the
+ * next state at once.  The polish and the output are scalar, in double.
+ * ||d R||^2 = d'Pd = ||L'd||^2 with P = L L' (triangular: half the work),
+ * computed only when the cheap lower bound lambda_min(P) ||d||^2 cannot
+ * already rule the exit out (`cheap` absorbs the rounding), so the exit
+ * decisions are those of the reference.
  *
- * In float mode the reported bound is honest: from the float iterate w the
- * kernel takes one layer T(w) in double and reports c/(1-rate) ||T(w) - w||_P,
- * which holds for any w (Banach), so the rounding of all float layers counts.
+ * In float mode the reported Lipschitz bound is honest: from the float
+ * iterate w the kernel takes one layer T(w) in double and reports
+ * c/(1-rate) ||T(w) - w||_P, which holds for any w (Banach).
  *
+ * No dynamic memory: work arrays are variable-length arrays on the stack.
  * Compiled on first use by lurie_cert.fasteval.  The file includes itself
  * twice (double, float) to share one body; compile it by absolute path.
  */
 #ifndef LC_BODY
 #define LC_BODY
-#include <math.h>
-#include <stdint.h>
-#include <stddef.h>
+#include "_polish_core.h"
 
 #define LC_INLINE static inline __attribute__((always_inline))
-
-typedef struct {
-    int64_t N;        /* states */
-    int n, p, m;      /* state dim, units, inputs */
-    int depth, early, kzero, const_thr;
-    double factor;    /* c rate / (1 - rate) */
-    double factor1;   /* c / (1 - rate), float-mode honest bound */
-    double tol, eb;   /* tolerance, a priori error bound at depth */
-    double cheap;     /* exit impossible while ||d||_2^2 > cheap */
-} lc_dims;
-
-typedef struct {  /* weights (row form, p x p etc.) */
-    const void *A1, *B1, *C1, *c0, *L;          /* REAL */
-    const double *lo0, *lox, *hi0, *hix, *Yf, *Wf;
-    const double *A1d, *B1d, *C1d, *c0d, *Rd;   /* double (float-mode bound) */
-} lc_weights;
 
 #define REAL double
 #define SUF(x) x##_f64
@@ -86,27 +73,33 @@ typedef struct {  /* weights (row form, p x p etc.) */
 #undef LC_SQRT
 #undef LC_INT
 
-int lc_abi_version(void) { return 4; }
+int lc_abi_version(void) { return 5; }
+
+/* The one-state path of the C export (lc_eval_one), over a batch: a scalar reference. */
+int64_t lc_eval_scalar(const lc_dims *d, const lc_weights *w, const double *X, const uint8_t *inside,
+                       double *U, int32_t *layers, double *bound, uint8_t *polished, int32_t *solves)
+{
+    for (int64_t r = 0; r < d->N; r++) {
+        int pol = 0;
+        layers[r] = lc_eval_one(d, w, X + r * d->n, inside[r], U + r * d->m, bound + r, &pol, solves + r);
+        polished[r] = (uint8_t)pol;
+    }
+    return d->N;
+}
 
 #else /* ---------------------------------------------------------- body */
 
-/* Thresholds of one state, in double (infinite ones stay infinite). */
-LC_INLINE void SUF(lc_thr)(const lc_weights *w, int n, int p, const double *x, double *lo, double *hi)
-{
-    for (int i = 0; i < p; i++) {
-        double a = w->lo0[i], b = w->hi0[i];
-        if (!isinf(a)) for (int k = 0; k < n; k++) a += x[k] * w->lox[i * n + k];
-        if (!isinf(b)) for (int k = 0; k < n; k++) b += x[k] * w->hix[i * n + k];
-        lo[i] = a;
-        hi[i] = b;
-    }
-}
-
-/* Output layer (and, for float, the honest bound) of one finished state. */
+/* Output of one finished state from its iterate v (Lipschitz exit or cap):
+ * u = Yf x + Wf s(v), first move clipped; at the cap the gap certificate of
+ * s(v) is tried too and the better bound kept. `blip` is the bound so far:
+ * the Lipschitz one (lip = 1; in float mode replaced by the honest one), the
+ * a priori one, or INFINITY. */
 LC_INLINE void SUF(lc_finish)(const lc_dims *d, const lc_weights *w, const int p, const double *x,
-                              const REAL *v, const REAL *lo, const REAL *hi, double *u, double *bound)
+                              const REAL *v, const REAL *lo, const REAL *hi, const double *lod,
+                              const double *hid, double blip, int lip, int at_cap, int inside,
+                              double *u, double *bound)
 {
-    const int n = d->n, m = d->m;
+    const int n = d->n, m = d->m, nu = d->nu;
     double sd[p];
     for (int i = 0; i < p; i++) {
         REAL c = v[i] < lo[i] ? lo[i] : v[i];
@@ -116,37 +109,55 @@ LC_INLINE void SUF(lc_finish)(const lc_dims *d, const lc_weights *w, const int p
     for (int k = 0; k < m; k++) {
         double acc = 0, acc2 = 0;
         for (int i = 0; i < n; i++) acc += x[i] * w->Yf[k * n + i];
-        for (int i = 0; i < p; i++) acc2 += sd[i] * w->Wf[k * p + i];
-        u[k] = acc + acc2;
+        for (int i = 0; i < p; i++) acc2 += sd[i] * w->WfT[(size_t)i * nu + k];
+        double uk = acc + acc2;
+        uk = uk < w->first_lo[k] ? w->first_lo[k] : uk;
+        u[k] = uk > w->first_hi[k] ? w->first_hi[k] : uk;
     }
+    double b = blip;
+    (void)lip;
 #if LC_F32
-    double wv[p], lw[p], hw[p], tw[p], y[p];
-    SUF(lc_thr)(w, n, p, x, lw, hw);
-    for (int k = 0; k < p; k++) { tw[k] = w->c0d[k]; wv[k] = (double)v[k]; y[k] = 0; }
-    for (int i = 0; i < n; i++)
-        for (int k = 0; k < p; k++) tw[k] += x[i] * w->C1d[i * p + k];
-    for (int i = 0; i < p; i++) {
-        double c = wv[i] < lw[i] ? lw[i] : wv[i];
-        c = c > hw[i] ? hw[i] : c;
-        const double si = wv[i] - c, wi = wv[i];
-        for (int k = 0; k < p; k++) tw[k] += si * w->B1d[i * p + k];
-        if (!d->kzero)
-            for (int k = 0; k < p; k++) tw[k] += wi * w->A1d[i * p + k];
+    if (d->certified && lip) {
+        double wv[p], tw[p], y[p];
+        for (int k = 0; k < p; k++) { tw[k] = w->c0d[k]; wv[k] = (double)v[k]; y[k] = 0; }
+        for (int i = 0; i < n; i++)
+            for (int k = 0; k < p; k++) tw[k] += x[i] * w->C1d[i * p + k];
+        for (int i = 0; i < p; i++) {
+            double c = wv[i] < lod[i] ? lod[i] : wv[i];
+            c = c > hid[i] ? hid[i] : c;
+            const double si = wv[i] - c, wi = wv[i];
+            for (int k = 0; k < p; k++) tw[k] += si * w->B1d[i * p + k];
+            if (!d->kzero)
+                for (int k = 0; k < p; k++) tw[k] += wi * w->A1d[i * p + k];
+        }
+        for (int i = 0; i < p; i++) {
+            const double di = tw[i] - wv[i];
+            for (int k = 0; k < p; k++) y[k] += di * w->Rd[i * p + k];
+        }
+        double ss = 0;
+        for (int k = 0; k < p; k++) ss += y[k] * y[k];
+        b = d->factor1 * sqrt(ss);
     }
-    for (int i = 0; i < p; i++) {
-        const double di = tw[i] - wv[i];
-        for (int k = 0; k < p; k++) y[k] += di * w->Rd[i * p + k];
-    }
-    double ss = 0;
-    for (int k = 0; k < p; k++) ss += y[k] * y[k];
-    *bound = d->factor1 * sqrt(ss);
-#else
-    (void)bound;
 #endif
+    if (at_cap) {
+        double sg[p], ug[m > 0 ? m : 1];
+        for (int i = 0; i < p; i++) {   /* the gap certificate is in double, from the iterate */
+            const double vi = (double)v[i];
+            sg[i] = vi - (vi < lod[i] ? lod[i] : (vi > hid[i] ? hid[i] : vi));
+        }
+        if (d->certified && inside && !LC_F32 && d->eb < b) b = d->eb;  /* a priori: exact layers only */
+        const double bg = lc_certify(d, w, x, sg, lod, hid, ug);
+        if (bg < b) {
+            b = bg;
+            for (int k = 0; k < m; k++) u[k] = ug[k];
+        }
+    }
+    *bound = b;
 }
 
 LC_INLINE void SUF(lc_run)(const lc_dims *d, const lc_weights *w, const int p, const double *X,
-                           const uint8_t *inside, double *U, int32_t *layers, double *bound)
+                           const uint8_t *inside, double *U, int32_t *layers, double *bound,
+                           uint8_t *polished, int32_t *solves)
 {
     /* one vector = one unit of LW states (GCC vector extension; plain SIMD) */
     typedef REAL vr __attribute__((vector_size(LW * sizeof(REAL))));
@@ -157,8 +168,9 @@ LC_INLINE void SUF(lc_run)(const lc_dims *d, const lc_weights *w, const int p, c
     vr v[p], vn[p], s[p], z[p], lo[p], hi[p], dd, ss = {0};
     int64_t who[LW];
     int j[LW];
+    double lod[LW][p], hid[LW][p], zd[LW][p];   /* per lane, double: thresholds and zeta */
+    int8_t last[LW][p];                          /* the last active set polished */
     REAL loc[p], hic[p];
-    double lod[p], hid[p];
     const REAL tol = (REAL)d->tol, factor = (REAL)d->factor, cheap = (REAL)d->cheap;
     for (int i = 0; i < p; i++) { loc[i] = (REAL)w->lo0[i]; hic[i] = (REAL)w->hi0[i]; }
     int64_t next = 0;
@@ -170,13 +182,19 @@ LC_INLINE void SUF(lc_run)(const lc_dims *d, const lc_weights *w, const int p, c
         if (next < d->N) {                                                            \
             const int64_t r_ = next++;                                                \
             const double *x_ = X + r_ * n;                                            \
-            who[q] = r_; j[q] = 0; active++;                                          \
+            who[q] = r_; j[q] = 0; active++; solves[r_] = 0; polished[r_] = 0;       \
+            lc_thr(w, n, p, x_, lod[q], hid[q]);                                      \
             if (d->const_thr) {                                                       \
                 for (int i = 0; i < p; i++) { lo[i][q] = loc[i]; hi[i][q] = hic[i]; } \
             } else {                                                                  \
-                SUF(lc_thr)(w, n, p, x_, lod, hid);                                   \
-                for (int i = 0; i < p; i++) { lo[i][q] = (REAL)lod[i]; hi[i][q] = (REAL)hid[i]; } \
+                for (int i = 0; i < p; i++) { lo[i][q] = (REAL)lod[q][i]; hi[i][q] = (REAL)hid[q][i]; } \
             }                                                                         \
+            if (d->psteps)                                                            \
+                for (int i = 0; i < p; i++) {                                         \
+                    double a_ = w->z0[i];                                             \
+                    for (int k = 0; k < n; k++) a_ += w->Zx[i * n + k] * x_[k];       \
+                    zd[q][i] = a_; last[q][i] = 2;                                    \
+                }                                                                     \
             for (int k = 0; k < p; k++) z[k][q] = 0;                                  \
             for (int i = 0; i < n; i++) {                                             \
                 const REAL xi = (REAL)x_[i];                                          \
@@ -189,18 +207,21 @@ LC_INLINE void SUF(lc_run)(const lc_dims *d, const lc_weights *w, const int p, c
         }                                                                             \
     } while (0)
 
-    for (int l = 0; l < LW; l++) LC_LOAD(l);
-    if (depth == 0) {  /* no layer: u from v = 0 */
+    if (depth == 0) {  /* no layer: u from v = 0, with the gap certificate */
         for (int64_t r = 0; r < d->N; r++) {
             REAL v0[p], l0[p], h0[p];
-            SUF(lc_thr)(w, n, p, X + r * n, lod, hid);
-            for (int i = 0; i < p; i++) { v0[i] = 0; l0[i] = (REAL)lod[i]; h0[i] = (REAL)hid[i]; }
+            double ld[p], hd[p];
+            lc_thr(w, n, p, X + r * n, ld, hd);
+            for (int i = 0; i < p; i++) { v0[i] = 0; l0[i] = (REAL)ld[i]; h0[i] = (REAL)hd[i]; }
             layers[r] = 0;
-            bound[r] = inside[r] ? d->eb : INFINITY;
-            SUF(lc_finish)(d, w, p, X + r * n, v0, l0, h0, U + r * m, bound + r);
+            solves[r] = 0;
+            polished[r] = 0;
+            SUF(lc_finish)(d, w, p, X + r * n, v0, l0, h0, ld, hd, INFINITY, 0, 1, inside[r],
+                           U + r * m, bound + r);
         }
         return;
     }
+    for (int l = 0; l < LW; l++) LC_LOAD(l);
     while (active > 0) {
         for (int i = 0; i < p; i++) {       /* s = v - clip(v, lo, hi), blend by masks */
             vr c = v[i];
@@ -224,51 +245,67 @@ LC_INLINE void SUF(lc_run)(const lc_dims *d, const lc_weights *w, const int p, c
             }
         }
         /* exit test: ||d||_2 first, the P-norm only if the exit is possible */
-        dd = (vn[0] - v[0]) * (vn[0] - v[0]);
-        for (int k = 1; k < p; k++) dd += (vn[k] - v[k]) * (vn[k] - v[k]);
         int need = 0;
-        for (int l = 0; l < LW; l++) {
-            j[l]++;
-            if (who[l] >= 0 && ((d->early && dd[l] <= cheap) ||
-                                (j[l] >= depth && (d->early || !inside[who[l]]))))
-                need = 1;
-        }
-        if (need) {
-            ss = ss - ss;
-            for (int k = 0; k < p; k++) {   /* (L' d)_k, L lower triangular: i >= k */
-                vr y = (vn[k] - v[k]) * L[k * p + k];
-                for (int i = k + 1; i < p; i++) y += (vn[i] - v[i]) * L[i * p + k];
-                ss += y * y;
+        if (d->certified) {
+            dd = (vn[0] - v[0]) * (vn[0] - v[0]);
+            for (int k = 1; k < p; k++) dd += (vn[k] - v[k]) * (vn[k] - v[k]);
+            for (int l = 0; l < LW; l++)
+                if (who[l] >= 0 && ((d->early && dd[l] <= cheap) ||
+                                    (j[l] + 1 >= depth && (d->early || !inside[who[l]] || LC_F32))))
+                    need = 1;
+            if (need) {
+                ss = ss - ss;
+                for (int k = 0; k < p; k++) {   /* (L' d)_k, L lower triangular: i >= k */
+                    vr y = (vn[k] - v[k]) * L[k * p + k];
+                    for (int i = k + 1; i < p; i++) y += (vn[i] - v[i]) * L[i * p + k];
+                    ss += y * y;
+                }
             }
         }
         for (int k = 0; k < p; k++) v[k] = vn[k];
-        if (!need) {
-            int cap = 0;
-            for (int l = 0; l < LW; l++) cap |= (who[l] >= 0 && j[l] >= depth);
-            if (!cap) continue;
-        }
         for (int l = 0; l < LW; l++) {
             const int64_t r = who[l];
             if (r < 0) continue;
-            const int last = (j[l] >= depth);
-            REAL b = 0;
-            int done = last;
-            const int have_b = need && ((d->early && dd[l] <= cheap) || (last && (d->early || !inside[r])));
+            j[l]++;
+            const int last_layer = (j[l] >= depth);
+            const int have_b = need && ((d->early && dd[l] <= cheap) ||
+                                        (last_layer && (d->early || !inside[r] || LC_F32)));
+            double blip = INFINITY;
+            int done = 0;
             if (have_b) {
-                b = factor * LC_SQRT(ss[l]);  /* rounded as numpy does */
+                const REAL b = factor * LC_SQRT(ss[l]);  /* rounded as numpy does */
+                blip = (double)b;
                 if (d->early && b <= tol) done = 1;
             }
-            if (!done) continue;
+            if (!d->early && !last_layer) continue;
             REAL vl[p], ll[p], hl[p];
+            if (!done && !last_layer && d->psteps && j[l] >= d->pfirst && (j[l] - d->pfirst) % d->pevery == 0) {
+                int changed = 0;
+                for (int i = 0; i < p; i++) {
+                    const int8_t q = (int8_t)((v[i][l] > hi[i][l]) - (v[i][l] < lo[i][l]));
+                    changed |= (q != last[l][i]);
+                    last[l][i] = q;
+                }
+                if (changed) {
+                    double vd[p];
+                    for (int i = 0; i < p; i++) vd[i] = (double)v[i][l];
+                    if (lc_polish(d, w, X + r * n, zd[l], lod[l], hid[l], vd, U + r * m, bound + r,
+                                  solves + r)) {
+                        layers[r] = j[l];
+                        polished[r] = 1;
+                        active--;
+                        LC_LOAD(l);
+                        continue;
+                    }
+                }
+            }
+            if (!done && !last_layer) continue;
             for (int k = 0; k < p; k++) { vl[k] = v[k][l]; ll[k] = lo[k][l]; hl[k] = hi[k][l]; }
             layers[r] = j[l];
-            if (!inside[r])
-                bound[r] = have_b ? (double)b : INFINITY;
-            else if (!d->early)
-                bound[r] = d->eb;
-            else
-                bound[r] = last ? ((double)b < d->eb ? (double)b : d->eb) : (double)b;
-            SUF(lc_finish)(d, w, p, X + r * n, vl, ll, hl, U + r * m, bound + r);
+            int lip = have_b;
+            if (!done && !d->early && d->certified && inside[r] && !LC_F32) { blip = d->eb; lip = 0; }  /* fixed depth */
+            SUF(lc_finish)(d, w, p, X + r * n, vl, ll, hl, lod[l], hid[l], blip, lip,
+                           !done && d->early, inside[r], U + r * m, bound + r);
             active--;
             LC_LOAD(l);
         }
@@ -276,18 +313,14 @@ LC_INLINE void SUF(lc_run)(const lc_dims *d, const lc_weights *w, const int p, c
 #undef LC_LOAD
 }
 
-/* Evaluate the N states of X (N x n, double): U (N x m), layers, bound. */
-int64_t SUF(lc_eval)(const lc_dims *d, const lc_weights *w, const double *X,
-                     const uint8_t *inside, double *U, int32_t *layers, double *bound)
+/* Evaluate the N states of X (N x n, double): U (N x m), layers, bound, polished, solves. */
+int64_t SUF(lc_eval)(const lc_dims *d, const lc_weights *w, const double *X, const uint8_t *inside,
+                     double *U, int32_t *layers, double *bound, uint8_t *polished, int32_t *solves)
 {
     switch (d->p) {   /* constant unit counts let the compiler unroll the unit loops */
-    case 1: SUF(lc_run)(d, w, 1, X, inside, U, layers, bound); break;
-    case 2: SUF(lc_run)(d, w, 2, X, inside, U, layers, bound); break;
-    case 4: SUF(lc_run)(d, w, 4, X, inside, U, layers, bound); break;
-    case 5: SUF(lc_run)(d, w, 5, X, inside, U, layers, bound); break;
-    case 10: SUF(lc_run)(d, w, 10, X, inside, U, layers, bound); break;
-    case 20: SUF(lc_run)(d, w, 20, X, inside, U, layers, bound); break;
-    default: SUF(lc_run)(d, w, d->p, X, inside, U, layers, bound); break;
+    case 10: SUF(lc_run)(d, w, 10, X, inside, U, layers, bound, polished, solves); break;
+    case 20: SUF(lc_run)(d, w, 20, X, inside, U, layers, bound, polished, solves); break;
+    default: SUF(lc_run)(d, w, d->p, X, inside, U, layers, bound, polished, solves); break;
     }
     return d->N;
 }

@@ -1,0 +1,492 @@
+"""Verified active-set polish of a network evaluation, and its certificate.
+
+A network iterate ``v`` names an active set: the units beyond their
+thresholds (``v_i > hi_i``: upper bound active, ``v_i < lo_i``: lower).  On
+that set the fixed point is the solution of a linear system in the unit
+space (the Schur complement of the QP's KKT system on the active rows)::
+
+    (I - D)_AA σ_A = ζ_A(x) - t_A(x),     σ_i = 0 off A,
+
+and ``u(σ) = Y_f x + W_f σ`` is the minimiser of the Lagrangian at the
+multipliers that ``σ`` encodes.  The result is accepted only with a
+certificate (:func:`lurie_cert._qp.gap_bound`): the point ``ū`` (``u(σ)``
+projected onto the simple bounds, active ones snapped exactly onto their
+bound) is primal feasible, the multipliers have the right sign, and the
+duality gap bounds ``||ū - u*||_H``, hence every entry of the first move.
+Where it fails, one primal-dual active-set step (Hintermüller, Ito &
+Kunisch, SIAM J. Optim. 2002; a semismooth Newton step on the network's
+fixed-point equation) proposes the next set: the pattern of ``D σ + ζ``.
+
+The same certificate applies to any iterate (``σ = σ(v)``), polished or
+not, so a state is certified at run time whether or not the network has a
+convergence certificate (state constraints).
+
+This module is numpy only (the deployment path); the C kernel implements
+the same steps (``_kernel.c``) and is tested against it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import _qp
+
+__all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns"]
+
+
+def _forward(L, R):
+    """``L^-1 r`` for each row r of R (L lower triangular), by forward substitution as the kernel does."""
+    Y = np.empty_like(R)
+    for k in range(L.shape[0]):
+        Y[:, k] = (R[:, k] - Y[:, :k] @ L[k, :k]) / L[k, k]
+    return Y
+
+
+def unit_pattern(V, lo, hi):
+    """+1 where a unit is above its upper threshold, -1 below its lower one, 0 inside."""
+    return (V > hi).astype(np.int8) - (V < lo).astype(np.int8)
+
+
+@dataclass(frozen=True)
+class PolishResult:
+    """Outcome of :meth:`Polisher.polish` for a batch of states.
+
+    Attributes
+    ----------
+    U : (batch, Nm) the certified point ``ū`` (first move ``U[:, :m]``)
+    bound : (batch,) certified bound on ``|ū_0 - u*_0|_inf`` (inf if none)
+    sigma : (batch, units) the unit activations used
+    steps : (batch,) active-set solves spent
+    """
+
+    U: np.ndarray
+    bound: np.ndarray
+    sigma: np.ndarray
+    steps: np.ndarray
+
+
+_FNV_OFFSET, _FNV_PRIME, _MASK = 14695981039346656037, 1099511628211, (1 << 64) - 1
+
+
+def pack_patterns(P):
+    """Unit patterns (rows of -1/0/+1) packed two bits per unit into uint64 words (the kernel's keys)."""
+    P = np.atleast_2d(np.asarray(P, dtype=np.int8))
+    p = P.shape[1]
+    W = max(1, (2 * p + 63) // 64)
+    bits = np.zeros((P.shape[0], 64 * W), dtype=np.uint8)
+    bits[:, 0:2 * p:2] = P > 0
+    bits[:, 1:2 * p:2] = P < 0
+    weights = (np.uint64(1) << np.arange(64, dtype=np.uint64))
+    return (bits.reshape(P.shape[0], W, 64).astype(np.uint64) * weights).sum(axis=2, dtype=np.uint64)
+
+
+def _fnv(words):
+    h = _FNV_OFFSET
+    for w in words:
+        h = ((h ^ int(w)) * _FNV_PRIME) & _MASK
+    return h
+
+
+class ActiveSetCache:
+    """A partial explicit MPC of sampled states, located by the network's first layers.
+
+    The optimal active sets met on sampled states are kept with their
+    affine laws on the state (re-derived from the QP on load; only the
+    patterns are stored): the unit activations ``σ_A(x) = E x + e`` and the
+    fixed point ``v*(x) = D σ(x) + ζ(x)``.  A state lies in a set's region
+    exactly when the pattern of ``v*(x)`` is that set (the signs of ``σ_A``
+    and the feasibility of the other units).  The regions are looked for in
+    a short list: the units' pattern after the schedule's first layers is a
+    key (a *bucket*), and each bucket lists the sets met from it, most
+    frequent first.  This only guesses: the set found is certified like any
+    other polished point, and a miss falls back to the active-set steps.
+    """
+
+    def __init__(self, net, sets, keys, lists):
+        p, n = net.n_units, net.n
+        sets = np.asarray(sets, dtype=np.int8).reshape(-1, p)
+        keys = np.asarray(keys, dtype=np.int8).reshape(-1, p)
+        lists = np.asarray(lists, dtype=np.int64).reshape(keys.shape[0], -1)
+        for P in (keys, sets):
+            if P.size and not np.all(np.isin(P, (-1, 0, 1))):
+                raise ValueError("a cached pattern has entries other than -1, 0, 1")
+        if lists.size and (lists.max() >= sets.shape[0] or lists.min() < -1):
+            raise ValueError("a bucket lists a set that is not in the cache")
+        M = np.eye(p) - np.asarray(net.D)
+        D = np.asarray(net.D)
+        Zx, z0 = np.asarray(net.Zx), np.asarray(net.z0)
+        self.sets, self.keys, self.lists = sets, keys, lists
+        self.E, self.V = [], []
+        for pat in sets:
+            A = np.flatnonzero(pat)
+            up, dn = pat[A] > 0, pat[A] < 0
+            # t_A(x) = t0 + T x on the active side
+            t0 = np.where(up, net.hi0[A], net.lo0[A])
+            T = np.where(up[:, None], net.hix[A], net.lox[A])
+            if np.any(~np.isfinite(t0)):
+                raise ValueError("a cached set activates a side that has no bound")
+            try:
+                Minv = np.linalg.inv(M[np.ix_(A, A)]) if A.size else np.zeros((0, 0))
+            except np.linalg.LinAlgError:
+                raise ValueError("a cached active set has dependent units") from None
+            E = Minv @ np.c_[Zx[A] - T, z0[A] - t0] if A.size else np.zeros((0, n + 1))
+            Vx = np.c_[Zx, z0] + (D[:, A] @ E if A.size else 0.0)
+            self.E.append(E)
+            self.V.append(Vx)
+        self._bucket = {k.tobytes(): i for i, k in enumerate(keys)}
+
+    @property
+    def n_sets(self):
+        return int(self.sets.shape[0])
+
+    @classmethod
+    def from_samples(cls, net, guesses, optimal, *, max_sets=4096, max_doubles=4_000_000, per_bucket=32,
+                     min_count=2):
+        """The cache of sampled (guess pattern, optimal pattern) pairs.
+
+        Keeps the most frequent optimal sets within ``max_sets`` and
+        ``max_doubles`` (their laws' size); each guess pattern becomes a
+        bucket listing up to ``per_bucket`` kept sets met from it at least
+        ``min_count`` times (a set met once from a bucket is as likely a tail
+        as a region), most frequent first.
+        """
+        guesses = np.asarray(guesses, dtype=np.int8)
+        optimal = np.asarray(optimal, dtype=np.int8)
+        p, n = net.n_units, net.n
+        if optimal.shape[0] == 0:
+            return None
+        sets, inv, counts = np.unique(optimal, axis=0, return_inverse=True, return_counts=True)
+        inv = np.asarray(inv).reshape(-1)
+        kept, size = [], 0
+        for j in np.argsort(-counts, kind="stable"):
+            k = int(np.count_nonzero(sets[j]))
+            if len(kept) >= max_sets or size + (p + k) * (n + 1) > max_doubles:
+                break
+            kept.append(int(j))
+            size += (p + k) * (n + 1)
+        new = {j: i for i, j in enumerate(kept)}
+        votes = {}
+        for g, o in zip(guesses, inv):
+            if int(o) in new:
+                d = votes.setdefault(g.tobytes(), {})
+                d[new[int(o)]] = d.get(new[int(o)], 0) + 1
+        keys = np.array([np.frombuffer(k, dtype=np.int8) for k in votes], dtype=np.int8).reshape(-1, p)
+        lists = np.full((len(votes), per_bucket), -1, dtype=np.int64)
+        for i, d in enumerate(votes.values()):
+            order = [s for s in sorted(d, key=lambda s: -d[s]) if d[s] >= min_count][:per_bucket]
+            lists[i, :len(order)] = order
+        keep = lists[:, 0] >= 0
+        if not keep.any():
+            return None  # no bucket met one set twice: nothing worth guessing from
+        return cls(net, sets[kept].reshape(-1, p), keys[keep], lists[keep])
+
+    def locate(self, X, keys, lo, hi):
+        """``(σ, found)``: the cached set whose region holds each state, tried in its bucket's order."""
+        X = np.atleast_2d(X)
+        s, p = X.shape[0], self.sets.shape[1]
+        sigma = np.zeros((s, p))
+        found = np.zeros(s, dtype=bool)
+        Xa = np.c_[X, np.ones(s)]
+        b = np.array([self._bucket.get(k.tobytes(), -1) for k in np.atleast_2d(keys)], dtype=np.int64)
+        for c in range(self.lists.shape[1]):
+            cand = np.where(b >= 0, self.lists[np.maximum(b, 0), c], -1)
+            todo = np.flatnonzero(~found & (cand >= 0))
+            for j in np.unique(cand[todo]):
+                rows = todo[cand[todo] == j]
+                Vs = Xa[rows] @ self.V[j].T
+                hit = np.all(unit_pattern(Vs, lo[rows], hi[rows]) == self.sets[j], axis=1)
+                r = rows[hit]
+                A = np.flatnonzero(self.sets[j])
+                if A.size:
+                    sigma[np.ix_(r, A)] = Xa[r] @ self.E[j].T
+                found[r] = True
+        return sigma, found
+
+    def c_tables(self):
+        """Arrays for the kernel: packed bucket keys, an FNV-1a open-addressing table, lists, laws."""
+        p = self.sets.shape[1]
+        keys = pack_patterns(self.keys) if self.keys.size else np.zeros((0, max(1, (2 * p + 63) // 64)),
+                                                                          dtype=np.uint64)
+        T = 1
+        while T < 2 * max(1, keys.shape[0]):
+            T *= 2
+        table = np.full(T, -1, dtype=np.int32)
+        for i, words in enumerate(keys):
+            h = _fnv(words) & (T - 1)
+            while table[h] >= 0:
+                h = (h + 1) & (T - 1)
+            table[h] = i
+        ks = np.array([e.shape[0] for e in self.E], dtype=np.int64)
+        n1 = self.V[0].shape[1] if self.V else 1
+        off = np.concatenate([[0], np.cumsum((p + ks) * n1)]).astype(np.int64)
+        flat = np.concatenate([np.r_[v.reshape(-1), e.reshape(-1)] for v, e in zip(self.V, self.E)]) \
+            if self.V else np.zeros(1)
+        return {"ckeys": np.ascontiguousarray(keys, dtype=np.uint64), "ctable": table,
+                "clists": np.ascontiguousarray(self.lists, dtype=np.int32), "csets": np.ascontiguousarray(self.sets),
+                "claw_off": off, "claw": np.ascontiguousarray(flat, dtype=np.float64),
+                "cwords": keys.shape[1], "csize": T, "cper": self.lists.shape[1]}
+
+
+class Polisher:
+    """The polish and its certificate for one implicit network (with its QP).
+
+    Everything here is derived from the network's QP and scaling, never
+    read from a file: the certificate uses ``H``, ``F`` and the constraint
+    rows themselves.
+
+    Two kinds of unit are told apart.  An *exact* unit is a simple bound
+    ``±u_k`` within constant limits, the only unit on its variable: its
+    slack is computed without rounding, so the certificate snaps an active
+    exact unit's variable onto its bound (exactly representable) and its
+    complementarity term is exactly zero.  Every other unit is *general*
+    (state constraints, general rows): its slack is computed with a
+    rounding bound, and a polished active set is solved with its general
+    thresholds moved inward by a few rounding units, so that ``ū`` is
+    strictly feasible; its complementarity term is then of the order of
+    ``σ · eps``, which enters the bound under a square root.
+    """
+
+    def __init__(self, net, cache=None):
+        qp = net.qp
+        if qp is None:
+            raise ValueError("the polish needs the network's QP")
+        self.net = net
+        self.cache = cache
+        self.m = m = net.m
+        H = np.asarray(qp.H)
+        self.H, self.F = H, np.asarray(qp.F)
+        self.Yf, self.Wf = np.asarray(net.Yf), np.asarray(net.Wf)
+        nu, p, n = H.shape[0], net.n_units, net.n
+        ev = np.linalg.eigvalsh(H)
+        # a lower bound on λ_min(H): eigvalsh is backward stable (error a few
+        # eps ||H||); take 100 of them off
+        lam_min = float(ev[0] - 100 * _qp.EPS * ev[-1])
+        if not lam_min > 0:
+            raise ValueError("H is too badly conditioned to certify a polish")
+        self.inv_sqrt_lam = 1.0 / np.sqrt(lam_min)
+        Hinv = np.linalg.inv(H)
+        # |e_i| <= ||e||_H sqrt((H^-1)_ii); 1e-8 relative covers the inverse's rounding
+        self.h_first = float(np.sqrt(np.diag(Hinv)[:m].max()) * (1 + 1e-8))
+        self.scale = np.asarray(net.scale)
+        self.M = np.eye(p) - np.asarray(net.D)
+        G, S, w = np.asarray(qp.G), np.asarray(qp.S_u), np.asarray(qp.w)
+        up = np.array([a for a, _, _ in net.units], dtype=int)
+        low = np.array([b for _, b, _ in net.units], dtype=int)
+        c = np.array([cc for _, _, cc in net.units], dtype=float)
+        pos = {int(r): j for j, r in enumerate(qp.network_rows)}
+        self._rows = (np.array([pos[a] for a in up]), np.array([pos[b] if b >= 0 else -1 for b in low]),
+                      c, len(pos))
+        self.g = self.scale[:, None] * G[up]  # scaled unit rows: g u in [lo(x), hi(x)]
+        self.has_lower = low >= 0
+        # exact units: ±u_k <= w_a (and the lower side ∓u_k <= w_b with c = 1), no state term
+        var = np.full(p, -1, dtype=int)
+        coef = np.zeros(p)
+        for i in range(p):
+            row = G[up[i]]
+            nz = np.flatnonzero(row)
+            if nz.size != 1 or abs(row[nz[0]]) != 1.0 or np.any(S[up[i]] != 0):
+                continue
+            if low[i] >= 0 and (c[i] != 1.0 or np.any(S[low[i]] != 0) or G[low[i], nz[0]] != -row[nz[0]]):
+                continue
+            var[i], coef[i] = nz[0], row[nz[0]]
+        counts = np.bincount(var[var >= 0], minlength=nu)
+        var[(var >= 0) & (counts[np.maximum(var, 0)] > 1)] = -1  # two units on one variable: general
+        self.exact = var >= 0
+        self.var = var
+        # variable bounds of exact units, and the snapped values: σ > 0 puts e u_k on w_a,
+        # σ < 0 on -w_b (exactly representable: only a negation)
+        wa = w[up]
+        wb = np.where(self.has_lower, w[np.maximum(low, 0)], np.inf)
+        self.snap_hi = np.where(coef > 0, wa, -wa)      # value of u_k when the upper side is active
+        self.snap_lo = np.where(coef > 0, -wb, wb)      # ... when the lower side is active
+        self.var_lo = np.where(coef > 0, -wb, -wa)
+        self.var_hi = np.where(coef > 0, wa, wb)
+        # the first move's projection box (what the plant can apply)
+        self.first_lo = np.full(m, -np.inf)
+        self.first_hi = np.full(m, np.inf)
+        for i in np.flatnonzero(self.exact & (var < m)):
+            self.first_lo[var[i]], self.first_hi[var[i]] = self.var_lo[i], self.var_hi[i]
+        self.gen = np.flatnonzero(~self.exact)
+        self.gnorm = np.linalg.norm(self.g, axis=1)
+        self.lox_abs, self.hix_abs = np.abs(np.asarray(net.lox)), np.abs(np.asarray(net.hix))
+        k = nu + p + n + 2
+        self.gamma = k * _qp.EPS / (1 - k * _qp.EPS)
+        # spectral norms of |H|, |F|, |g| bound the rounding of r = H ū + F x + g'σ
+        # (||(|A| |y|)||_2 <= || |A| ||_2 ||y||_2), up to a factor 1 + 1e-8 for their own rounding
+        self.norms = tuple(float(np.linalg.norm(np.abs(A), 2)) * (1 + 1e-8) if A.size else 0.0
+                           for A in (H, self.F, self.g))
+        # ||ū - ũ||_H = ||L^-1 r|| with H = L L': the exact H^-1-norm of the residual, rounded
+        # up by 2 nu eps kappa(L) for the triangular solve (Higham 2002, Thm 8.5)
+        self.LH = np.linalg.cholesky(H)
+        self.tri_fac = 1.0 + 2.0 * nu * _qp.EPS * float(np.sqrt(ev[-1] / ev[0])) + 1e-12
+
+    # -- certificate -------------------------------------------------------
+    def multipliers(self, sigma):
+        """Multipliers ``λ >= 0`` of the QP's network rows that ``σ`` encodes, and a wrong-sign flag."""
+        up, low, c, nrows = self._rows
+        nu_raw = np.atleast_2d(sigma) * self.scale
+        lam = np.zeros((nu_raw.shape[0], nrows))
+        lam[:, up] = np.maximum(nu_raw, 0.0)
+        hl = self.has_lower
+        lam[:, low[hl]] = np.maximum(-nu_raw[:, hl], 0.0) / c[hl]
+        return lam, np.any((nu_raw < 0) & ~hl, axis=1)
+
+    def point(self, X, sigma):
+        """``ū``: the Lagrangian minimiser ``Y_f x + W_f σ`` with its exact units clipped or snapped."""
+        U = np.atleast_2d(X) @ self.Yf.T + np.atleast_2d(sigma) @ self.Wf.T
+        ex = np.flatnonzero(self.exact)
+        if ex.size:
+            k = self.var[ex]
+            S = np.atleast_2d(sigma)[:, ex]
+            U[:, k] = np.where(S > 0, self.snap_hi[ex], np.where(
+                S < 0, self.snap_lo[ex], np.clip(U[:, k], self.var_lo[ex], self.var_hi[ex])))
+        return U
+
+    def certify(self, X, sigma):
+        """``(ū, bound)``: the certified point and the bound on its first move's error.
+
+        The duality gap of ``ū`` and the multipliers encoded by ``σ`` bounds
+        ``||ū - u*||_H`` (see :mod:`lurie_cert.polish`):
+        ``||ū - u*||_H <= ||L^-1 r||_2 + sqrt(2 Σ_i σ_i s_i)`` (``H = L L'``)
+        with the stationarity residual ``r = H ū + F x + g'σ`` and the unit
+        slacks ``s_i`` on the active side; the rounding of ``r`` (``γ_k`` times
+        the norms of the absolute values, Higham 2002, §3.5) enters through
+        ``1 / sqrt(λ_min(H))``, that of the slacks through ``err``.  ``bound = inf`` where
+        ``ū`` is not feasible or a multiplier has the wrong sign.
+        """
+        X, sigma = np.atleast_2d(X), np.atleast_2d(sigma)
+        Ub = self.point(X, sigma)
+        gamma = self.gamma
+        bad = np.any((sigma < 0) & ~self.has_lower, axis=1)
+        comp = np.zeros(X.shape[0])
+        xn = np.linalg.norm(X, axis=1)
+        un = np.linalg.norm(Ub, axis=1)
+        if self.gen.size:
+            gi = self.gen
+            gu = Ub @ self.g[gi].T
+            lo, hi = self.net.thresholds(X)
+            lo, hi = lo[:, gi], hi[:, gi]
+            ax = np.abs(X)
+            with np.errstate(invalid="ignore"):
+                err = gamma * (self.gnorm[gi] * un[:, None]
+                               + np.where(np.isfinite(hi), np.abs(hi) + ax @ self.hix_abs[gi].T, 0.0)
+                               + np.where(np.isfinite(lo), np.abs(lo) + ax @ self.lox_abs[gi].T, 0.0))
+                su = hi - gu
+                sl = gu - lo
+            feasible = np.all((su + err >= 0) & (sl + err >= 0), axis=1)
+            sg = sigma[:, gi]
+            with np.errstate(invalid="ignore"):
+                comp = np.sum(np.where(sg > 0, sg * (np.maximum(su, 0) + err), 0.0)
+                              + np.where(sg < 0, -sg * (np.maximum(sl, 0) + err), 0.0), axis=1)
+            bad |= ~feasible
+        r = Ub @ self.H.T + X @ self.F.T + sigma @ self.g
+        nH, nF, nG = self.norms
+        r_err = gamma * (nH * un + nF * xn + nG * np.linalg.norm(sigma, axis=1))
+        y = _forward(self.LH, r)
+        eH = (np.linalg.norm(y, axis=1) * self.tri_fac + r_err * self.inv_sqrt_lam
+              + np.sqrt(2.0 * np.maximum(comp, 0.0))) * (1 + 1e-12)
+        return Ub, np.where(bad, np.inf, eH * self.h_first)
+
+    def project_first(self, U):
+        """The first move clipped onto the input bounds (never farther from u*_0, which lies in them)."""
+        return np.clip(np.atleast_2d(U)[:, : self.m], self.first_lo, self.first_hi)
+
+    # -- polish ------------------------------------------------------------
+    def solve(self, X, pattern, *, singular="lstsq"):
+        """Unit activations of the fixed point on each state's pattern (batched by pattern).
+
+        Returns ``(σ, wrong, ζ, lo, hi)``: ``wrong`` marks states whose
+        solution has a multiplier of the wrong sign (or, with
+        ``singular="fail"``, a singular system: dependent active rows).
+        General active units are solved with their threshold moved inward
+        by ``16 γ (1 + |t| + |ζ|)`` so that the point is strictly feasible.
+
+        """
+        net = self.net
+        X = np.atleast_2d(X)
+        pattern = np.atleast_2d(pattern).copy()
+        zeta = net.zeta(X)
+        lo, hi = net.thresholds(X)
+        t = np.where(pattern > 0, hi, np.where(pattern < 0, lo, 0.0))
+        if self.gen.size:
+            gi = self.gen
+            eta = 16 * self.gamma * (1.0 + np.abs(t[:, gi]) + np.abs(zeta[:, gi]))
+            t[:, gi] -= np.sign(pattern[:, gi]) * eta
+        sigma = np.zeros_like(zeta)
+        wrong = np.zeros(X.shape[0], dtype=bool)
+        pats, inv = np.unique(pattern, axis=0, return_inverse=True)
+        inv = np.asarray(inv).reshape(-1)
+        for g, pat in enumerate(pats):
+            A = np.flatnonzero(pat)
+            if A.size == 0:
+                continue
+            members = np.flatnonzero(inv == g)
+            MAA = self.M[np.ix_(A, A)]
+            rhs = (zeta[np.ix_(members, A)] - t[np.ix_(members, A)]).T
+            if singular == "fail":
+                try:
+                    L = np.linalg.cholesky(MAA)
+                except np.linalg.LinAlgError:
+                    wrong[members] = True
+                    continue
+                sol = np.linalg.solve(L.T, np.linalg.solve(L, rhs))
+            else:
+                sol = _qp.solve_or_lstsq(MAA, rhs)
+            sigma[np.ix_(members, A)] = sol.T
+        # a unit must have the sign of its side; else the set is not the optimum's
+        wrong |= np.any(((pattern > 0) & (sigma < 0)) | ((pattern < 0) & (sigma > 0)), axis=1)
+        return sigma, wrong, zeta, lo, hi
+
+    def polish(self, X, V, *, steps=3, tol=np.inf, singular="lstsq"):
+        """Polish each state from its iterate ``V``; up to ``steps`` active-set solves.
+
+        A state stops at the first certified point with bound ``<= tol``
+        (with ``tol=0``, it runs until the active set stops moving, keeping
+        the best point).  Returns a :class:`PolishResult`; states never
+        certified keep ``bound = inf``.
+        """
+        net = self.net
+        X = np.atleast_2d(X)
+        lo, hi = net.thresholds(X)
+        pattern = unit_pattern(V, lo, hi)
+        s = X.shape[0]
+        Uout = np.full((s, self.H.shape[0]), np.nan)
+        bound = np.full(s, np.inf)
+        sig_out = np.zeros((s, net.n_units))
+        used = np.zeros(s, dtype=int)
+        todo = np.arange(s)
+        steps = max(0, int(steps))
+        if self.cache is not None and steps and todo.size:
+            # the cached region that holds the state, if any: one certificate (counted as a solve)
+            sig_c, found = self.cache.locate(X, pattern, lo, hi)
+            fi = np.flatnonzero(found)
+            if fi.size:
+                used[fi] += 1
+                Ub, b = self.certify(X[fi], sig_c[fi])
+                Uout[fi], bound[fi], sig_out[fi] = Ub, b, sig_c[fi]
+                todo = np.setdiff1d(todo, fi[b <= tol])
+        for it in range(steps):
+            if todo.size == 0:
+                break
+            sigma, wrong, zeta, lo_t, hi_t = self.solve(X[todo], pattern[todo], singular=singular)
+            used[todo] += 1
+            # next set: the pattern of D σ + ζ (one semismooth Newton step).  A set that
+            # moves has a violated bound or a wrong sign, so its point is certified only
+            # at the last step (a nearly degenerate bound can still certify there).
+            Vn = sigma @ np.asarray(net.D).T + zeta
+            nxt = unit_pattern(Vn, lo_t, hi_t)
+            moved = np.any(nxt != pattern[todo], axis=1)
+            test = ~wrong & (~moved | (it == steps - 1))
+            b = np.full(todo.size, np.inf)
+            Ub = np.full((todo.size, self.H.shape[0]), np.nan)
+            if test.any():
+                Ub[test], b[test] = self.certify(X[todo[test]], sigma[test])
+            ok = b <= tol
+            better = b < bound[todo]
+            upd = todo[better]
+            Uout[upd], bound[upd], sig_out[upd] = Ub[better], b[better], sigma[better]
+            pattern[todo] = nxt
+            todo = todo[~ok & moved]
+        return PolishResult(Uout, bound, sig_out, used)

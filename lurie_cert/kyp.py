@@ -82,10 +82,13 @@ def riccati_lyapunov(A, B, W, rho, *, eps_rel=1e-6, tol=1e-12, max_iter=40):
     whose boundary is the Riccati equation of the bounded-real lemma,
     ``P = A_s' P (I - G P)^-1 A_s + Q_s`` with ``G = B R^-1 B'``.  Its minimal
     (stabilising) solution is computed by the structure-preserving doubling
-    algorithm (Chu, Fan & Lin 2005, with ``G -> -G``); ``eps I`` is added to
-    ``Q_s`` so that the Schur complement is ``-eps I`` and (LMI) is strict.
-    The iteration breaks down (and None is returned) when no solution exists,
-    i.e. when the frequency-domain inequality fails somewhere on ``|z| = rho``.
+    algorithm for the discrete-time Riccati equation (Chu, Fan, Lin & Wang,
+    Int. J. Control 2004; here with ``G -> -G``): ``H_k`` is the value of the
+    ``2^k``-step problem, so ``k`` doublings cover ``2^k`` steps.  ``eps I`` is
+    added to ``Q_s`` so that the Schur complement is ``-eps I`` and (LMI) is
+    strict.  The iteration breaks down (and None is returned) when no solution
+    exists, i.e. when the frequency-domain inequality fails somewhere on
+    ``|z| = rho``.
 
     Parameters
     ----------
@@ -95,7 +98,9 @@ def riccati_lyapunov(A, B, W, rho, *, eps_rel=1e-6, tol=1e-12, max_iter=40):
         Numeric supply (:func:`lurie_cert.multipliers.supply_matrix`).
     rho : float
     eps_rel : float, optional
-        ``eps`` relative to ``||Q_s|| + ||G||``-scaled size of the problem.
+        ``eps = eps_rel ||Q_s||``: a larger ``eps`` gives a larger margin of
+        (LMI) and a more positive ``P``, at the price of a slightly larger
+        smallest feasible ``rho``.
     tol : float, optional
         Relative change of the iterate at which the doubling stops.
     max_iter : int, optional
@@ -159,7 +164,9 @@ class FrequencyResponse:
 
     Uses the eigendecomposition of ``A_c`` when its eigenvector matrix is well
     conditioned (one ``p x n`` product per frequency), and the complex Schur
-    form (a triangular solve) otherwise.
+    form (a triangular solve) otherwise.  ``radius`` is the spectral radius of
+    ``A_c``: the linear gain ``phi = c y`` is in the slope class, so no rate
+    below it can be certified.
     """
 
     def __init__(self, system):
@@ -189,14 +196,6 @@ class FrequencyResponse:
             return (self.left / (z - self.lam)) @ self.right
         n = self.S.shape[0]
         Y = sla.solve_triangular(z * np.eye(n) - self.S, self.right, check_finite=False)
-        return self.left @ Y
-
-    def apply(self, z, X):
-        """``H(z) X`` without forming ``H(z)`` (eigendecomposition mode), ``X`` of shape ``(p, k)``."""
-        if self.mode == "eig":
-            return self.left @ ((self.right @ X) / (z - self.lam)[:, None])
-        n = self.S.shape[0]
-        Y = sla.solve_triangular(z * np.eye(n) - self.S, self.right @ X, check_finite=False)
         return self.left @ Y
 
 
@@ -285,12 +284,14 @@ class _InteriorPoint:
     """Maximise ``t`` subject to ``F_theta(omega_k) >= t I`` on a frequency grid and ``theta`` in
     the multiplier set, by a primal log-barrier method in the ``O(p)`` coefficients.
 
-    The barrier ``t / mu + sum_k log det(F_k - t I) + sum log s`` (``s``: the
-    linear slacks of the multiplier set) is self-concordant; it is maximised
-    by damped Newton steps with the normalisation ``sum(d) = p`` as an
-    equality, and ``mu`` decreases once a step is short (near the central
-    path).  There ``t* <= t + mu (nu + sqrt(nu) + 1)`` (``nu``: the barrier
-    parameter), which proves infeasibility on the grid once it is negative.
+    The barrier ``t / mu + sum_k log det(w_k F_k - t I) + sum log s`` (``s``:
+    the linear slacks of the multiplier set, ``w_k``: per-frequency weights
+    that leave the feasible set unchanged) is self-concordant; it is
+    maximised by Newton steps (backtracking on the barrier) with the
+    normalisation ``sum(d) = p`` as an equality, and ``mu`` decreases tenfold
+    once the Newton decrement is below 1 (near the central path).  There
+    ``t* <= t + mu (nu + sqrt(nu) + 1)`` (``nu``: the barrier parameter),
+    which shows that no multiplier works on the grid once it is negative.
     The Hessian of ``log det`` is assembled from ``U G V'`` (``U, V in {P, Q}``,
     ``G = (F - t I)^-1``), i.e. from ``G``, ``H G`` and ``H G H'``: ``O(p^3)``
     per frequency and no eigendecomposition.
@@ -677,17 +678,17 @@ class KYPCertifier:
         # If the coefficients carried over do not certify rho, search new ones, warm-started;
         # if that fails too, once more from the starting coefficients (the warm start
         # can sit in a corner of the multiplier set that suited a different rate).
+        warm_is_cold = (np.array_equal(self.search.theta, self.start_theta)
+                        and np.array_equal(self.search.hint, self.start_theta))
         for start in ("warm", "cold"):
             if not (breakdown or res is None or res["rho"] > rho):
                 break
             if start == "cold":
                 # an infeasible grid problem is infeasible from any start (it is convex),
                 # and a warm start that was the starting point needs no second run
-                if self.search.last_status == "infeasible" or was_start:
+                if self.search.last_status == "infeasible" or warm_is_cold:
                     break
                 self.search.theta = self.search.hint = self.start_theta.copy()
-            was_start = (np.array_equal(self.search.theta, self.start_theta)
-                         and np.array_equal(self.search.hint, self.start_theta))
             theta = self.search.search(rho)
             if theta is None:
                 continue

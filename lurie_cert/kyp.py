@@ -125,7 +125,7 @@ def riccati_lyapunov(A, B, W, rho, *, eps_rel=1e-6, tol=1e-12, max_iter=40):
     Gk = Bt @ sla.cho_solve(cho, Bt.T)
     H = 0.5 * (H + H.T)
     Gk = 0.5 * (Gk + Gk.T)
-    eps = eps_rel * max(np.linalg.norm(H, 2), 1e-12)
+    eps = eps_rel * max(float(np.abs(np.linalg.eigvalsh(H)).max()), 1e-12)  # ||Q_s||_2, Q_s symmetric
     H = H + eps * np.eye(N)
     I = np.eye(N)
     h0 = np.linalg.norm(H, 1)
@@ -260,8 +260,10 @@ class _Frequency:
         self.z, self.H, self.r = z, H, r
         # The constraint is weight * F_theta >= t I: the same feasible set, but
         # frequencies near a pole of H (where F is large) no longer dominate the
-        # barrier's scaling; F's size is about ||P_z|| ||Q_z|| <= (1 + r ||H||)^2.
-        self.weight = 1.0 / (1.0 + r * float(np.linalg.norm(H, 2))) ** 2
+        # barrier's scaling; F's size is about ||P_z|| ||Q_z|| <= (1 + r ||H||)^2, with
+        # ||H||_2 <= sqrt(||H||_1 ||H||_inf).
+        norm = math.sqrt(float(np.abs(H).sum(axis=0).max() * np.abs(H).sum(axis=1).max()))  # >= ||H||_2
+        self.weight = 1.0 / (1.0 + r * norm) ** 2
         I = np.eye(H.shape[0])
         self.Pz, self.Qz = r * H - I, r * H + I
         self.blocks = [(-1.0 + 0j, "P", "Q")]
@@ -323,12 +325,17 @@ class _InteriorPoint:
         ld = sum(2.0 * float(np.sum(np.log(np.real(np.diag(L))))) for L in chols)
         return t / mu + ld + float(np.sum(np.log(self.A_in @ theta)))
 
-    def _chol(self, theta, t):
+    def _forms(self, theta):
+        """``w_k F_k(theta)`` at every grid frequency (linear in ``theta``)."""
+        return [f.weight * _margin_matrix(f.Pz, f.Qz, f.z, theta, self.lay) for f in self.freqs]
+
+    def _chol(self, theta, t, forms=None):
+        """Cholesky factors of ``w_k F_k(theta) - t I``, or None outside the domain."""
         if np.any(self.A_in @ theta <= 0):
             return None
         out = []
-        for f in self.freqs:
-            F = f.weight * _margin_matrix(f.Pz, f.Qz, f.z, theta, self.lay)
+        for F in (forms if forms is not None else self._forms(theta)):
+            F = F.copy()
             F[np.diag_indices_from(F)] -= t
             try:
                 out.append(sla.cholesky(F, lower=True, check_finite=False))
@@ -388,8 +395,12 @@ class _InteriorPoint:
         grad[n] += 1.0 / mu
         return grad, hess
 
-    def run(self, theta, *, target, max_newton=50):
-        """``(theta, t, status, newton)``; status ``"feasible"``, ``"infeasible"`` or ``"stalled"``."""
+    def run(self, theta, *, target, max_newton=50, margin=None):
+        """``(theta, t, status, newton)``; status ``"feasible"``, ``"infeasible"`` or ``"stalled"``.
+
+        ``margin``: ``grid_margin(theta)`` if the caller has it (circle only: the
+        Zames-Falb start is moved inside the multiplier set first).
+        """
         lay = self.lay
         p, n = lay.p, lay.size
         theta = np.array(theta, dtype=float)
@@ -402,7 +413,7 @@ class _InteriorPoint:
             theta[p:] = np.maximum(theta[p:], lag)
             if np.any(self.A_in @ theta <= 0):
                 theta[p:] = lag
-        lam = self.grid_margin(theta)
+        lam = margin if (margin is not None and not lay.order) else self.grid_margin(theta)
         if lam > target:
             return theta, lam, "feasible", 0
         # start 1% of the margin's scale below the smallest eigenvalue, with mu such that
@@ -414,7 +425,8 @@ class _InteriorPoint:
         KKT = np.zeros((n + 2, n + 2))
         KKT[:n + 1, n + 1] = c
         KKT[n + 1, :n + 1] = c
-        chols = self._chol(theta, t)
+        forms = self._forms(theta)
+        chols = self._chol(theta, t, forms)
         best = (theta, lam)
         centred_at = 0
         for newton in range(1, max_newton + 1):
@@ -436,16 +448,18 @@ class _InteriorPoint:
             # that leaves the domain fails its Cholesky factorisation
             value = self._value(theta, t, mu, chols)
             slope = float(grad @ step)
+            d_forms = self._forms(step[:n])  # the forms are linear in theta: no product per trial
             a = 1.0
             while a > 1e-10:
                 th_n, t_n = theta + a * step[:n], t + a * step[n]
-                chols_n = self._chol(th_n, t_n)
+                forms_n = [F + a * dF for F, dF in zip(forms, d_forms)]
+                chols_n = self._chol(th_n, t_n, forms_n)
                 if chols_n is not None and self._value(th_n, t_n, mu, chols_n) >= value + 0.01 * a * slope:
                     break
                 a *= 0.5
             else:
                 break
-            theta, t, chols = th_n, t_n, chols_n
+            theta, t, chols, forms = th_n, t_n, chols_n, forms_n
             if t > best[1]:
                 best = (theta, t)
             if t > target:
@@ -478,7 +492,7 @@ class MultiplierSearch:
         Frequencies of the uniform grid of a validation sweep.
     """
 
-    def __init__(self, system, order, *, n_grid=9, n_sweep=33):
+    def __init__(self, system, order, *, n_grid=9, n_sweep=21):
         self.freq = FrequencyResponse(system)
         self.layout = _Layout(system.n_channels, order)
         self.order = order
@@ -520,7 +534,7 @@ class MultiplierSearch:
             lo_w, hi_w = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
             res = minimize_scalar(lambda w: self._lambda_min(w, rho, theta), bounds=(lo_w, hi_w),
                                   method="bounded", options={"xatol": 1e-3 * (hi_w - lo_w) + 1e-9,
-                                                             "maxiter": 10})
+                                                             "maxiter": 8})
             best.append((float(res.x), float(res.fun)))
         best.sort(key=lambda t: t[1])
         self.eval_time += time.perf_counter() - t0
@@ -546,12 +560,15 @@ class MultiplierSearch:
                 # start from the best of the last success, the last search's end
                 # point and their midpoint (an infeasible search at a much smaller
                 # rate can end near the boundary of the multiplier set)
-                starts = [self.theta, self.hint, 0.5 * (self.theta + self.hint)]
-                start = max(starts, key=ip.grid_margin)
+                starts = [self.theta]
+                if not np.array_equal(self.hint, self.theta):
+                    starts += [self.hint, 0.5 * (self.theta + self.hint)]
+                margins = [ip.grid_margin(th) for th in starts]
+                i = int(np.argmax(margins))
                 # Zames-Falb: aim for a margin well inside the FDI (a barely feasible
                 # multiplier tends to leave the minimal Riccati solution indefinite)
                 goal = target if not self.order else max(target, 0.02)
-                theta, t, status, steps = ip.run(start, target=goal)
+                theta, t, status, steps = ip.run(starts[i], target=goal, margin=margins[i])
                 if status != "feasible" and t > target:
                     status = "feasible"
                 self.n_newton += steps
@@ -637,8 +654,10 @@ class KYPCertifier:
             if P is None:
                 break
             last = P
-            ok, margins, _, _ = verify_point(P, coeffs, self.A_hat, self.B_hat, self.maps, rho, margin)
-            if ok or not margins["lmi"] > 0:
+            ok, margins, Pc, cc = verify_point(P, coeffs, self.A_hat, self.B_hat, self.maps, rho, margin)
+            if ok:  # the dict of _verify_or_repair, without checking the same point twice
+                return {"rho": rho, "P": Pc, "coeffs": cc, "margins": margins}, False
+            if not margins["lmi"] > 0:
                 break
             if margins["lyapunov"] < margin:
                 # Zames-Falb: the minimal solution need not be positive definite

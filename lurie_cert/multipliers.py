@@ -444,8 +444,15 @@ def dissipation_matrix(P, A_hat, B_hat, W, rho):
     R[:N, :N] = rho ** 2 * P
     Q = X - R + W
     Q = 0.5 * (Q + Q.T)
-    scale = np.linalg.norm(X, 2) + rho ** 2 * np.linalg.norm(P, 2) + np.linalg.norm(W, 2)
+    scale = _sym_norm(X) + rho ** 2 * _sym_norm(P) + _sym_norm(W)
     return Q, scale
+
+
+def _sym_norm(M):
+    """Spectral norm of a symmetric matrix, ``max |lambda|`` (several times cheaper than an SVD)."""
+    M = np.asarray(M, dtype=float)
+    ev = np.linalg.eigvalsh(0.5 * (M + M.T))
+    return float(max(abs(ev[0]), abs(ev[-1]))) if ev.size else 0.0
 
 
 def verify_point(P, coeffs, A_hat, B_hat, maps, rho, margin):

@@ -36,7 +36,6 @@ import time
 import warnings
 from dataclasses import dataclass, field
 
-import cvxpy as cp
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
@@ -80,6 +79,8 @@ def _rate_problem(M, P, constraints, solver):
     boundary.  Either way the point is verified in numpy afterwards.
     Returns ``(t, problem)`` (``t`` is None for the feasibility form).
     """
+    import cvxpy as cp  # the SDP only: the KYP path and the numpy checks need no CVXPY
+
     I = np.eye(M.shape[0])
     if solver == "clarabel":
         t = cp.Variable(name="t")
@@ -498,6 +499,8 @@ def _pick_certify_solver(solver, system):
 
 def _run_solver(problem, solver):
     """Solve; return ``(status, seconds)``; SolverError is a failed status."""
+    import cvxpy as cp
+
     t0 = time.perf_counter()
     try:
         with warnings.catch_warnings():
@@ -573,6 +576,8 @@ class _FixedSystemSDP:
     """(LMI) for a given system and multiplier, with ``rho`` as a parameter."""
 
     def __init__(self, system, multiplier, solver, stats):
+        import cvxpy as cp
+
         self.system = system
         self.multiplier = multiplier
         self.solver = solver
@@ -596,7 +601,7 @@ class _FixedSystemSDP:
         self.mv.set_rho(rho)
         status, secs = _run_solver(self.problem, self.solver)
         self.stats.add(status, secs)
-        if status != cp.OPTIMAL or self.P.value is None or not _slack_positive(self.t):
+        if status != "optimal" or self.P.value is None or not _slack_positive(self.t):
             return None
         res = _verify_or_repair(self.P.value, self.mv.value(), self.A_hat, self.B_hat, self.maps, rho, margin)
         if res is not None:

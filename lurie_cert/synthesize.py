@@ -32,7 +32,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cvxpy as cp
 import numpy as np
 
 from .certify import (
@@ -143,6 +142,8 @@ class _GainSDP:
     """
 
     def __init__(self, D, multiplier, structure, solver, stats, *, mode, P_fixed=None):
+        import cvxpy as cp  # the synthesis SDPs only
+
         n = D.shape[0]
         self.D, self.n, self.structure, self.solver, self.stats, self.mode = D, n, structure, solver, stats, mode
         maps = multiplier_maps(np.eye(n), np.zeros((n, n)), (0.0, 1.0), multiplier.order)
@@ -212,7 +213,7 @@ class _GainSDP:
         self.mv.set_rho(rho)
         status, secs = _run_solver(self.problem, self.solver)
         self.stats.add(status, secs)
-        if status != cp.OPTIMAL or not _slack_positive(self.t):
+        if status != "optimal" or not _slack_positive(self.t):
             return None
         try:
             K = self._gain_value()

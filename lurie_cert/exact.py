@@ -66,7 +66,7 @@ def _network_guess(qp, X, rows, B, U, LAM, res_all, idx, hscale):
     rows ``idx[ok]`` of U, LAM, res_all and returns ``ok``.
     """
     from .network import implicit_network, layer_map
-    from .polish import Polisher
+    from .polish import Polisher, unit_pattern
 
     net = implicit_network(qp, formulation="merged", scaling="jacobi")
     pol = Polisher(net)
@@ -83,11 +83,16 @@ def _network_guess(qp, X, rows, B, U, LAM, res_all, idx, hscale):
             for _ in range(layers - done_layers):
                 V = step(V)
             done_layers = layers
-            r = pol.polish(X[todo], V[todo], steps=8, tol=0.0)
+            # a pattern with more active units than variables is never a regular vertex: the
+            # states whose guess has one wait for more layers (infeasible states keep them)
+            lo_t, hi_t = net.thresholds(X[todo])
+            k = np.count_nonzero(unit_pattern(V[todo], lo_t, hi_t), axis=1)
+            try_now = k <= qp.nu
+            r = pol.polish(X[todo], np.where(try_now[:, None], V[todo], 0.0), steps=8, tol=0.0)
             lam, _ = pol.multipliers(r.sigma)
             Uc = np.where(np.isfinite(r.U), r.U, 0.0)
             res = _qp.kkt_residual(H, Fx[todo], Gn, B[todo], Uc, lam, hscale=hscale)
-            good = np.isfinite(r.U).all(axis=1) & (res <= _qp.KKT_TOL)
+            good = try_now & np.isfinite(r.U).all(axis=1) & (res <= _qp.KKT_TOL)
             tgt = idx[todo[good]]
             U[tgt] = Uc[good]
             LAM[tgt] = 0.0
@@ -98,6 +103,42 @@ def _network_guess(qp, X, rows, B, U, LAM, res_all, idx, hscale):
             if todo.size == 0:
                 break
     return ok
+
+
+def _independent_rows(G, rows):
+    """The rows (in the order given) that stay linearly independent of those kept before them."""
+    keep = []
+    for r in rows:
+        if np.linalg.matrix_rank(G[keep + [int(r)]]) == len(keep) + 1:
+            keep.append(int(r))
+    return np.array(sorted(keep), dtype=int)
+
+
+def _from_interior_point(H, f, G, b, u0, lam0):
+    """Active-set correction from an interior-point point, trying several readings of its active set.
+
+    At a degenerate optimum (more tight rows than their rank, or weakly
+    active rows) one reading can fail where another succeeds: the rows whose
+    multiplier exceeds their slack; the tight rows; the rows with a clearly
+    positive multiplier; the tight rows reduced to an independent subset,
+    largest multiplier first.  The first that verifies is kept (best residual
+    otherwise).
+    """
+    slack = b - G @ u0
+    scale = max(1.0, np.abs(b).max(initial=0.0))
+    lscale = max(1.0, np.abs(lam0).max(initial=0.0))
+    tight = np.flatnonzero(slack < 1e-7 * scale)
+    guesses = [np.flatnonzero(lam0 > np.maximum(slack, 0)), tight,
+               np.flatnonzero(lam0 > 1e-8 * lscale),
+               _independent_rows(G, tight[np.argsort(-lam0[tight])]) if tight.size else tight]
+    best = None
+    for guess in guesses:
+        u, lam, res, _ = _qp.correct_active_set(H, f, G, b, guess)
+        if best is None or res < best[2]:
+            best = (u, lam, res)
+        if res <= _qp.KKT_TOL:
+            break
+    return best
 
 
 def solve_exact(qp, X, *, raise_infeasible=False):
@@ -160,8 +201,7 @@ def solve_exact(qp, X, *, raise_infeasible=False):
         if u0 is None:
             reasons[k] = f"QP solver failed ({status}); no exact solution found"
             continue
-        guess = np.flatnonzero(lam0 > np.maximum(b - Gn @ u0, 0))
-        u, lam, res, _ = _qp.correct_active_set(H, f, Gn, b, guess)
+        u, lam, res = _from_interior_point(H, f, Gn, b, u0, lam0)
         if res > _qp.KKT_TOL:
             if status not in ("Solved", "AlmostSolved"):
                 reasons[k] = f"QP solver status {status}; no exact solution found"

@@ -114,7 +114,7 @@ def _c_arrays(built):
         "WfT": np.asarray(net.Wf).T, "M": pol.M, "D": net.D, "Zx": net.Zx, "z0": net.z0, "H": pol.H,
         "F": pol.F, "g": pol.g, "gnorm": pol.gnorm, "loxa": pol.lox_abs, "hixa": pol.hix_abs,
         "snap_hi": pol.snap_hi, "snap_lo": pol.snap_lo, "var_lo": pol.var_lo, "var_hi": pol.var_hi,
-        "first_lo": pol.first_lo, "first_hi": pol.first_hi, "LH": pol.LH, "region_lo": built.region_lo,
+        "first_lo": pol.first_lo, "first_hi": pol.first_hi, "LH": pol.LH, "sqrt_Mii": pol.sqrt_Mii, "region_lo": built.region_lo,
         "region_hi": built.region_hi,
     }
     i32 = {"var": pol.var, "gen": pol.gen if pol.gen.size else np.zeros(1), "has_lower": pol.has_lower}
@@ -221,6 +221,7 @@ int lurie_net_evaluate(const double *x, double *u, double *bound)
         .eb = {_g(built.error_bound if built.certified else np.inf)}, .cheap = 0.0,
         .inv_sqrt_lam = {_g(pol.inv_sqrt_lam)}, .h_first = {_g(pol.h_first)}, .gamma = {_g(pol.gamma)},
         .nH = {_g(nH)}, .nF = {_g(nF)}, .nG = {_g(nG)}, .tri_fac = {_g(pol.tri_fac)},
+        .dM = {_g(pol.dM)}, .lam_max_M = {_g(pol.lam_max_M)},
         .cwords = {cwords}, .csize = {csize}, .cper = {cper}}};
     double b = INFINITY;
     int inside = 1, polished = 0, k;
@@ -250,10 +251,10 @@ void lurie_net_control(const double *x, double *u)
 def _out_dir(path):
     out = Path(path)
     if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out}: exists and is not a directory")
+        raise InputError(f"{out}: exists and is not a directory")
     parent = out.parent if str(out.parent) else Path(".")
     if not parent.is_dir():
-        raise InputError(f"--out {out}: parent directory {parent} does not exist")
+        raise InputError(f"{out}: parent directory {parent} does not exist")
     return out
 
 
@@ -293,7 +294,7 @@ def export_c(built, out_dir):
                 out.rmdir()
             except OSError:
                 pass
-        raise InputError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
+        raise InputError(f"{out}: cannot write ({exc.strerror or exc})") from None
     return h, c
 
 
@@ -321,7 +322,7 @@ def onnx_model(built, *, opset=17):
     A1, B1, C1, c0 = built.layer_matrices(np.float64)
     Yf, Wf = _first_rows(built)
     kzero = not np.any(built.gain)
-    state_thr = bool(np.any(net.lox) or np.any(net.hix))
+    state_thr = net.state_dependent
     inits = {"C1": C1, "c0": c0, "B1": B1, "YfT": Yf.T, "WfT": Wf.T}
     if not kzero:
         inits["A1"] = A1
@@ -392,9 +393,9 @@ def export_onnx(built, out):
     else:
         target_dir = out.parent if str(out.parent) else Path(".")
         if not target_dir.is_dir():
-            raise InputError(f"--out {out}: directory {target_dir} does not exist")
+            raise InputError(f"{out}: directory {target_dir} does not exist")
         if out.is_dir():
-            raise InputError(f"--out {out}: is a directory")
+            raise InputError(f"{out}: is a directory")
     model = onnx_model(built)
     created = not target_dir.exists()
     target_dir.mkdir(exist_ok=True)
@@ -406,5 +407,5 @@ def export_onnx(built, out):
                 target_dir.rmdir()
             except OSError:
                 pass
-        raise InputError(f"--out {out}: cannot write ({exc.strerror or exc})") from None
+        raise InputError(f"{out}: cannot write ({exc.strerror or exc})") from None
     return out

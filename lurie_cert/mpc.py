@@ -1,6 +1,6 @@
 """MPC problems and their condensed quadratic programs.
 
-Conventions (DESIGN-NOTES §1).  MPC at state ``x``::
+Conventions (docs/design-notes.md §1).  MPC at state ``x``::
 
     min  x_N' P x_N + sum_{i=0}^{N-1} (x_i' Q x_i + u_i' R u_i)
     s.t. x_{i+1} = A x_i + B u_i,  x_0 = x,
@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._util import check_shape as _check_shape
+from ._util import readonly as _readonly
 from .errors import DimensionError, InputError
 
 __all__ = ["MPCProblem", "QP", "condense", "as_qp"]
@@ -56,11 +58,6 @@ def _matrix(value, name, *, ndim=2, allow_inf=False, column=False):
     return arr
 
 
-def _check_shape(arr, shape, name):
-    if arr.shape != tuple(shape):
-        raise DimensionError(f"{name} must have shape {tuple(shape)}, found {arr.shape}")
-
-
 def _symmetric(M, name, *, definite):
     """Check symmetry (scaled tolerance) and definiteness; return symmetric part."""
     scale = max(1.0, np.abs(M).max())
@@ -85,11 +82,6 @@ def _bound(value, size, name, default):
     if arr.shape != (size,):
         raise DimensionError(f"{name} must have {size} entries, found {arr.size}")
     return arr
-
-
-def _readonly(*arrays):
-    for a in arrays:
-        a.setflags(write=False)
 
 
 # --------------------------------------------------------------------------
@@ -191,7 +183,7 @@ class QP:
 
 @dataclass(frozen=True)
 class MPCProblem:
-    """Linear-quadratic MPC problem (DESIGN-NOTES §1).
+    """Linear-quadratic MPC problem (docs/design-notes.md §1).
 
     Use :meth:`from_arrays` (or :func:`lurie_cert.io.load_problem`) to build
     one; the constructor itself does not validate.
@@ -270,17 +262,39 @@ class MPCProblem:
         return cls(A, B, Q, R, P, N, u_min, u_max, x_min, x_max)
 
     @classmethod
-    def from_statespace(cls, sys, Q, R, *, N, **kwargs):
-        """Build from a discrete-time python-control ``StateSpace``."""
-        dt = getattr(sys, "dt", None)
-        if dt is None or dt is False or dt == 0:
-            raise InputError("the StateSpace model is continuous-time; discretise it first "
-                             "(for example control.sample_system(sys, Ts))")
-        D = np.asarray(sys.D, dtype=float)
-        if np.any(D != 0):
-            # The MPC model has no feedthrough; D does not enter x+ = Ax + Bu.
-            pass
-        return cls.from_arrays(sys.A, sys.B, Q, R, N=N, **kwargs)
+    def from_statespace(cls, sys, Q, R, *, N, dt=None, method="zoh", **kwargs):
+        """Build from a python-control system: ``StateSpace`` or ``TransferFunction``.
+
+        A ``TransferFunction`` is converted to a state-space realisation
+        (``control.tf2ss``; its states are that realisation's, so give ``Q``
+        and the state bounds in them).  A continuous-time system is refused
+        unless ``dt`` is given; it is then discretised with
+        ``control.sample_system(sys, dt, method=method)`` (``"zoh"``, the
+        default, or ``"foh"``, ``"tustin"``, ``"euler"``, ``"backward_diff"``,
+        ...).  The feedthrough ``D`` does not enter ``x+ = A x + B u``.
+        Other keywords are those of :meth:`from_arrays`.
+        """
+        try:
+            import control
+        except ImportError:  # pragma: no cover - control is a dependency
+            raise InputError("python-control is needed: pip install control") from None
+        if isinstance(sys, control.TransferFunction):
+            sys = control.tf2ss(sys)
+        if not isinstance(sys, control.StateSpace):
+            raise InputError(f"expected a python-control StateSpace or TransferFunction, found {type(sys).__name__}")
+        if not control.isdtime(sys, strict=True):
+            if dt is None:
+                raise InputError("the system is continuous-time; give dt (the sampling time) to discretise it, "
+                                 "e.g. from_statespace(sys, Q, R, N=10, dt=0.05, method='zoh')")
+            if not (isinstance(dt, (int, float, np.floating)) and np.isfinite(dt) and dt > 0):
+                raise InputError(f"dt must be a positive sampling time, found {dt!r}")
+            try:
+                sys = control.sample_system(sys, float(dt), method=method)
+            except (ValueError, TypeError, NotImplementedError) as exc:
+                raise InputError(f"cannot discretise with method {method!r}: {exc}") from None
+        elif dt is not None and not np.isclose(float(dt), float(sys.dt)):
+            raise InputError(f"the system is already discrete with dt = {sys.dt}; dt = {dt} contradicts it")
+        return cls.from_arrays(np.asarray(sys.A), np.asarray(sys.B), Q, R, N=N, **kwargs)
 
     def prediction_matrices(self):
         """Return (Φ, Γ): stacked predictions x_1..x_N = Φ x + Γ u."""
@@ -298,7 +312,7 @@ class MPCProblem:
 
 
 def condense(problem):
-    """Condense an :class:`MPCProblem` into a :class:`QP` (DESIGN-NOTES §1).
+    """Condense an :class:`MPCProblem` into a :class:`QP` (docs/design-notes.md §1).
 
     Rows are ordered stage by stage: for each stage the input rows
     (upper then lower, per component), then the predicted-state rows of the
@@ -353,3 +367,55 @@ def as_qp(obj):
     if isinstance(obj, MPCProblem):
         return condense(obj)
     raise InputError(f"expected an MPCProblem or a QP, found {type(obj).__name__}")
+
+
+def _simple_bound_rows(qp):
+    """Rows ``±u_k <= w`` (one entry ±1, no state term): the input bounds."""
+    G, S = np.asarray(qp.G), np.asarray(qp.S_u)
+    single = (np.count_nonzero(G, axis=1) == 1) & np.all((G == 0) | (np.abs(G) == 1), axis=1)
+    return single & ~np.any(S != 0, axis=1)
+
+
+def soften(problem, weight):
+    """The QP with its state (and other general) bounds made soft, with quadratic penalties.
+
+    Every bound ``lo <= g u <= hi`` that is not a simple input bound becomes
+    ``lo <= g u + s <= hi`` with its own free slack ``s``, penalised by
+    ``weight * s²`` in the cost (docs/design-notes.md §8).  The decision variables
+    are ``(u, s)``: each softened bound brings one unit and one variable, so
+    the network has no more units than variables and a global certificate
+    can exist.  A slack that is not bounded (rather than ``s >= 0``) keeps
+    the two sides of a bound in one unit.  The first move is still
+    ``u[:m]``.  Returns ``(qp, n_soft)``.
+    """
+    weight = float(weight)
+    if not (np.isfinite(weight) and weight > 0):
+        raise InputError(f"the soft-constraint weight must be positive and finite, found {weight}")
+    qp = as_qp(problem)
+    G, S, w = np.asarray(qp.G), np.asarray(qp.S_u), np.asarray(qp.w)
+    nu = qp.nu
+    soft = ~_simple_bound_rows(qp) & np.any(G != 0, axis=1)
+    rows = np.flatnonzero(soft)
+    # pair the two sides of each bound (g and -c g): one slack per bound
+    dirs = G[rows] / np.linalg.norm(G[rows], axis=1, keepdims=True) if rows.size else G[rows]
+    slack_of = {}
+    k = 0
+    for i, r in enumerate(rows):
+        if int(r) in slack_of:
+            continue
+        slack_of[int(r)] = (k, 1.0)
+        for j in range(i + 1, rows.size):
+            if int(rows[j]) not in slack_of and np.abs(dirs[i] + dirs[j]).max() <= 1e-10:
+                c = np.linalg.norm(G[rows[j]]) / np.linalg.norm(G[r])
+                slack_of[int(rows[j])] = (k, -c)
+                break
+        k += 1
+    Gs = np.zeros((G.shape[0], k))
+    for r, (j, c) in slack_of.items():
+        Gs[r, j] = c
+    H = np.zeros((nu + k, nu + k))
+    H[:nu, :nu] = qp.H
+    H[nu:, nu:] = weight * np.eye(k)
+    F = np.vstack([np.asarray(qp.F), np.zeros((k, qp.n))])
+    labels = tuple(lab + (f" (soft, weight {weight:g})" if soft[i] else "") for i, lab in enumerate(qp.labels))
+    return QP(H, F, np.hstack([G, Gs]), S.copy(), w.copy(), qp.m, labels), k

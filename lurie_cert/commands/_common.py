@@ -7,15 +7,70 @@ import numpy as np
 from ..errors import InputError
 from ..io import load_matrix
 
-__all__ = ["add_json", "parse_gain", "parse_box", "fmt_matrix"]
+__all__ = ["add_json", "add_soft", "soft_problem", "gain_option", "gain_value", "parse_gain", "parse_box", "fmt_matrix"]
 
 
 def add_json(parser):
     parser.add_argument("--json", action="store_true", help="machine-readable output on stdout")
 
 
+def add_soft(parser):
+    parser.add_argument("--soft", type=float, metavar="WEIGHT",
+                        help="make the state bounds soft, penalised by WEIGHT * s^2 (lurie_cert.mpc.soften): "
+                             "the network of the soft MPC, with no more units than variables (default: hard "
+                             "bounds)")
+
+
+def soft_problem(problem, weight):
+    """The problem, or its softened QP (``--soft WEIGHT``)."""
+    if weight is None:
+        return problem
+    from ..mpc import soften
+
+    qp, k = soften(problem, weight)
+    if k == 0:
+        raise InputError("--soft: the problem has no state or general bounds to soften")
+    return qp
+
+
+def gain_option(value):
+    """``--gain`` as given: a :class:`~lurie_cert.gainfile.GainFile` when it names a gain file
+    (``synthesize --out K.npz``, which carries its scaling), else the text itself."""
+    from ..gainfile import is_gain_file, load_gain
+
+    if value is not None and is_gain_file(value):
+        return load_gain(value)
+    return value
+
+
+def gain_value(value):
+    """``--gain`` text as library data: None, a number, or the matrix of a bare .npy/.csv file.
+
+    (A gain file is read by :func:`gain_option`.)  The shape is checked by
+    the library against the network's unit count.
+    """
+    if value is None:
+        return None
+    try:
+        k = float(value)
+    except ValueError:
+        from pathlib import Path
+
+        if not Path(value).exists():
+            raise InputError(f"--gain {value}: neither a number nor an existing .npy/.csv file") from None
+        K = load_matrix(value, "gain")
+        if not np.all(np.isfinite(K)):
+            raise InputError(f"{value}: the gain contains NaN or inf") from None
+        if K.ndim == 2 and 1 in K.shape:
+            K = K.reshape(-1)  # a row or a column: the diagonal of K
+        return K
+    if not np.isfinite(k):
+        raise InputError(f"--gain {value}: must be finite")
+    return k
+
+
 def parse_gain(value, n_units):
-    """``--gain``: a number (K = number·I) or a .npy/.csv matrix file."""
+    """``--gain``: a number (K = number·I) or a bare .npy/.csv matrix file (no scaling attached)."""
     from ..network import as_gain
 
     if value is None:
@@ -25,8 +80,14 @@ def parse_gain(value, n_units):
     except ValueError:
         from pathlib import Path
 
+        from ..gainfile import is_gain_file
+
         if not Path(value).exists():
             raise InputError(f"--gain {value}: neither a number nor an existing .npy/.csv file") from None
+        if is_gain_file(value):
+            raise InputError(f"--gain {value}: a gain file carries the row scaling it was synthesised for, "
+                             "and only 'certify --gain' reads it; here give a number or a bare .npy/.csv "
+                             "matrix (np.load(FILE)['K'])") from None
         K = load_matrix(value, "gain")
         if not np.all(np.isfinite(K)):
             raise InputError(f"{value}: the gain contains NaN or inf") from None

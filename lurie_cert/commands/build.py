@@ -1,10 +1,12 @@
 """``lurie-cert build``: a network file with a certified depth for a tolerance over a box of states."""
 
+import numpy as np
+
 from ..errors import InputError
 from ..io import load_problem
 from ..netfile import save_network
 from . import Outcome
-from ._common import add_json, parse_box, progress_printer
+from ._common import add_json, add_soft, parse_box, progress_printer
 
 
 def register(sub):
@@ -27,6 +29,7 @@ def register(sub):
     p.add_argument("--samples", type=int, default=2000,
                    help="random states of the box for the measured work and the check (default: 2000)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the samples (default: 0)")
+    add_soft(p)
     p.add_argument("--sign", metavar="KEY.pem", help="sign the file with this Ed25519 private key "
                                                      "(needs the 'sign' extra; default: unsigned)")
     add_json(p)
@@ -44,7 +47,20 @@ def run(args):
     lo, hi = parse_box(args.state_box, problem.n)
     res = build_network(problem, tol=args.tol, box_lo=lo, box_hi=hi, structure=args.structure,
                         scaling=args.scaling, check_samples=args.samples, seed=args.seed,
-                        progress=progress_printer())
+                        soft=args.soft, progress=progress_printer())
     save_network(args.out, res.built, sign_key=args.sign)
-    data = {**res.to_json(), "out": args.out, "signed": bool(args.sign)}
+    data = {**res.to_json(), **_certificate_fields(res.built), "out": args.out, "signed": bool(args.sign)}
     return Outcome(0, data, res.summary() + f"\n  written to {args.out}" + (" (signed)" if args.sign else ""))
+
+
+def _certificate_fields(built):
+    """The certificate document's fields (schema lurie-cert-certificate/1, ``lurie-cert verify``)."""
+    from ..verify import network_fields
+
+    out = network_fields(built.net, built.gain, problem=built.problem)
+    if not built.certified:  # "measured": no convergence certificate to carry (verify NET.npz instead)
+        return out
+    out.update({"lyapunov": np.asarray(built.P).tolist(),
+                "multiplier": {"kind": "circle", "order": 0, "effective_order": 0,
+                               "coefficients": {"T": np.asarray(built.T).tolist()}}})
+    return out

@@ -11,7 +11,7 @@ unrolled network for three gains K, the closed loop from x0 = [-200, -200],
 the control action over the state space, the warm-started residuals along
 the trajectory), measures each claim the paper makes about them, compares
 the QP of the authors' public script with the true condensed QP
-(DESIGN-NOTES section 1), measures how much merging and row scaling shorten
+(docs/design-notes.md §1), measures how much merging and row scaling shorten
 the network (sections 3-4), and adds the certificates when
 :mod:`lurie_cert.certify` and :mod:`lurie_cert.synthesize` are installed.
 Every number in the generated Markdown is computed by this module; nothing
@@ -31,11 +31,11 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 
-from ..errors import InputError, LurieCertError
-from ..exact import fixed_point, solve_exact
-from ..mpc import QP, MPCProblem, as_qp, condense
-from ..network import as_gain, implicit_network, unroll
-from ..simulate import simulate_mpc, simulate_network
+from lurie_cert.errors import InputError, LurieCertError
+from lurie_cert.exact import fixed_point, solve_exact
+from lurie_cert.mpc import QP, MPCProblem, as_qp, condense
+from lurie_cert.network import as_gain, implicit_network, unroll
+from lurie_cert.simulate import simulate_mpc, simulate_network
 
 __all__ = [
     "A_PAPER",
@@ -61,7 +61,7 @@ __all__ = [
 A_PAPER = np.array([[4.0 / 3.0, -2.0 / 3.0], [1.0, 0.0]])
 B_PAPER = np.array([[0.0], [1.0]])
 Q_PAPER = np.array([[1.0, -2.0 / 3.0], [-2.0 / 3.0, 3.0 / 2.0]])
-#: The authors' script uses 3/22 where the paper prints 3/2 (DESIGN-NOTES §1).
+#: The authors' script uses 3/22 where the paper prints 3/2 (docs/design-notes.md §1).
 Q_SCRIPT = np.array([[1.0, -2.0 / 3.0], [-2.0 / 3.0, 3.0 / 22.0]])
 R_PAPER = np.array([[1.0]])
 #: The paper's terminal cost P~ (four digits, and not the DARE solution).
@@ -96,7 +96,7 @@ def paper_problem(*, terminal="paper"):
     ----------
     terminal : {"paper", "dare"}
         ``"paper"`` uses the printed P~; ``"dare"`` the DARE solution for
-        Q~, R~ (the terminal cost DESIGN-NOTES §4 measured with).
+        Q~, R~ (the terminal cost docs/design-notes.md §4 measured with).
     """
     if terminal not in ("paper", "dare"):
         raise InputError(f"terminal must be 'paper' or 'dare', found {terminal!r}")
@@ -147,7 +147,7 @@ def paper_network(problem):
 
 
 def unit_eigenvalue_count(D, *, tol=1e-9):
-    """Number of eigenvalues of the symmetric ``D`` within ``tol`` of 1 (DESIGN-NOTES §2)."""
+    """Number of eigenvalues of the symmetric ``D`` within ``tol`` of 1 (docs/design-notes.md §2)."""
     ev = np.linalg.eigvalsh(0.5 * (np.asarray(D) + np.asarray(D).T))
     return int(np.sum(np.abs(ev - 1.0) <= tol))
 
@@ -568,12 +568,12 @@ def _figure_depth(path, depth_rows, state_names, cap):
 def _certificate_modules():
     """Return (LurieSystem, certify_rate, synthesize_gain or None), or None if unavailable."""
     try:
-        from ..certify import certify_rate
-        from ..lurie import LurieSystem
+        from lurie_cert.certify import certify_rate
+        from lurie_cert.lurie import LurieSystem
     except ImportError:
         return None
     try:
-        from ..synthesize import synthesize_gain
+        from lurie_cert.synthesize import synthesize_gain
     except ImportError:
         synthesize_gain = None
     return LurieSystem, certify_rate, synthesize_gain
@@ -581,7 +581,7 @@ def _certificate_modules():
 
 def _certify(mods, K, D):
     """Circle certificate of the error dynamics; a dict with what was obtained."""
-    from ..errors import NotCertifiable
+    from lurie_cert.errors import NotCertifiable
 
     LurieSystem, certify_rate, _ = mods
     try:
@@ -599,7 +599,7 @@ def _certify(mods, K, D):
 
 
 def _synthesize(mods, D):
-    from ..errors import NotCertifiable
+    from lurie_cert.errors import NotCertifiable
 
     synthesize_gain = mods[2]
     if synthesize_gain is None:
@@ -623,7 +623,7 @@ def _certified_depth_section(problem, *, synthesis=None, measured=None):
     """Markdown for the certified-depth section, or "" without :mod:`lurie_cert.bounds`.
 
     PLACE RESERVED FOR THE CERTIFIED-DEPTH SECTION (lead engineer,
-    :mod:`lurie_cert.bounds`, DESIGN-NOTES §5).  Returns "" when
+    :mod:`lurie_cert.bounds`, docs/design-notes.md §5).  Returns "" when
     ``lurie_cert.bounds`` (or the certifier) is not importable, or when a
     bound cannot be computed, so the report never shows a depth it did not
     compute.  The version below is a minimal one: the a priori Banach bound
@@ -641,7 +641,7 @@ def _certified_depth_section(problem, *, synthesis=None, measured=None):
         worst sampled depth, for comparison.
     """
     try:
-        from ..bounds import apriori_depth, box_vertices
+        from lurie_cert.bounds import apriori_depth, box_vertices
     except ImportError:
         return ""
     mods = _certificate_modules()
@@ -682,7 +682,7 @@ def _certified_depth_section(problem, *, synthesis=None, measured=None):
 
 def _build_section(problem, summary, *, quick=False):
     """Markdown for ``lurie-cert build`` on the seed, with early exit and the polish measured."""
-    from ..build import build_network
+    from lurie_cert.build import build_network
 
     lo, hi = np.full(2, -BOX), np.full(2, BOX)
     res = build_network(problem, tol=TOL, box_lo=lo, box_hi=hi, check_samples=200 if quick else 2000)
@@ -750,7 +750,7 @@ def _grid(side):
 
 def _closed_loop_qp(qp, x0, steps):
     """Exact MPC of an arbitrary QP applied to the paper's plant."""
-    from ..simulate import ClosedLoop
+    from lurie_cert.simulate import ClosedLoop
 
     x = np.asarray(x0, dtype=float)
     xs, us = [x], []
@@ -818,7 +818,7 @@ def run_report(out_dir, *, quick=False):
         v = np.zeros(paper_net.n_units)
         v[pos[a]] = v[pos[b]] = 1.0
         pair_check = max(pair_check, float(np.abs(paper_net.D @ v - v).max()))
-    from .. import network as _network
+    from lurie_cert import network as _network
 
     obstruction = getattr(_network, "obstruction", None)  # the core's own wording, when available
     obs = obstruction(paper_net) if obstruction is not None else None
@@ -1001,7 +1001,7 @@ def run_report(out_dir, *, quick=False):
                       "merged Jacobi\nsynth. K", jac, synth["gain"], 20_000))
     # the optimal gain K* = I - 2(2I - D)^-1 on the geometrically centred
     # minimum-condition scaling (lurie_cert.spectral): what `build` uses
-    from ..spectral import optimal_gain
+    from lurie_cert.spectral import optimal_gain
 
     net_geo = implicit_network(problem, formulation="merged", scaling="auto", centring="geometric")
     specs.append(("merged_auto_optimal", "merged, auto scaling (geometric centring), optimal K*",
@@ -1024,7 +1024,7 @@ def run_report(out_dir, *, quick=False):
                    "worst_sample": r["layers"][2] if r["reached"][2] else None}
         for r in depth_rows
     }
-    # the same two states with the DARE terminal cost (what DESIGN-NOTES §4 used)
+    # the same two states with the DARE terminal cost (what docs/design-notes.md §4 used)
     dare = paper_problem(terminal="dare")
     u2_dare = np.asarray(solve_exact(dare, X2, raise_infeasible=True).u)
     dare_rows = []

@@ -24,12 +24,17 @@ resident memory from ``os.wait4``'s rusage of that child):
 * ``CLI certify``: ``lurie-cert certify PROBLEM --scaling jacobi --gain K.npy --json``,
   the whole command (import, network, vertex bound, certificate, simulation);
 * ``CLI synthesize diagonal``: ``lurie-cert synthesize PROBLEM --structure diagonal --json``
-  (default ``--scaling auto``: Jacobi and the minimum-condition scaling).
+  (default ``--scaling auto``: Jacobi and the minimum-condition scaling);
+* ``CLI build``: ``lurie-cert build PROBLEM --tol 1e-6 --state-box -1:1,-1:1,-1:1,-1:1 --out NET.npz
+  --json`` (the issue's build row: candidate scalings and gains, certificates, a priori depth,
+  measured work and the check against the exact MPC on 2000 sampled states), from ``--build-min``
+  units on.
 
 Usage::
 
     python reports/bench_sdp.py [--units 50 100 200 400] [--anchor-units 12]
-                                [--sdp-max 50] [--sdp-diagonal-max 50] [--timeout 900]
+                                [--sdp-max 50] [--sdp-diagonal-max 50] [--build-min 100]
+                                [--timeout 900]
 
 Writes ``reports/bench_sdp.md`` and ``reports/bench_sdp.png``; raw results
 go to ``reports/bench_sdp.json`` (one object per case) so that the report
@@ -49,6 +54,7 @@ ROOT = os.path.dirname(HERE)
 
 PERTURBATION = 0.02
 SEED = 0
+BUILD_BOX = "-1:1,-1:1,-1:1,-1:1"
 
 API_CHILD = r"""
 import json, sys, time
@@ -158,6 +164,9 @@ def run_case(units, case, files, timeout):
     cli = [sys.executable, "-m", "lurie_cert.cli"]
     if case == "CLI certify":
         argv = cli + ["certify", problem, "--scaling", "jacobi", "--gain", gain, "--json"]
+    elif case == "CLI build":
+        argv = cli + ["build", problem, "--tol", "1e-6", "--state-box", BUILD_BOX, "--json",
+                      "--out", os.path.join(os.path.dirname(problem), f"net{units}.npz")]
     else:
         argv = cli + ["synthesize", problem, "--structure", "diagonal", "--json"]
     rc, out, err, wall, mb = run_child(argv, timeout)
@@ -171,6 +180,8 @@ def run_case(units, case, files, timeout):
         row["error"] = (err.strip().splitlines() or ["no output"])[-1][:120]
         return row
     cert = data.get("certificate", data)
+    if case == "CLI build":
+        row["depth"] = data.get("depth")
     row.update(rate=data.get("rate"), lower_bound=data.get("lower_bound"), exit=rc,
                solver=(cert.get("solver") or {}).get("name"), n_solves=(cert.get("solver") or {}).get("n_solves"),
                certified=bool(data.get("certified")))
@@ -179,6 +190,49 @@ def run_case(units, case, files, timeout):
 
 def _fmt(v, spec):
     return "-" if v is None else format(v, spec)
+
+
+#: The "Done when" table of issue 11: (case, units, limit in seconds of wall time).
+TARGETS = [("CLI certify", 100, 5.0), ("CLI certify", 200, 30.0), ("CLI certify", 400, 180.0),
+           ("CLI synthesize diagonal", 200, 60.0), ("CLI build", 200, 60.0), ("CLI build", 400, 300.0)]
+MEMORY_LIMIT_MB = 2048.0
+RATE_TOL = 1e-3
+
+
+def done_when(results, sdp, family):
+    """Lines of the report comparing the measured rows with the issue's targets (wall time of the
+    whole command; memory and SDP agreement for certify)."""
+    rows = {(r["units"], r["case"]): r for r in results}
+    out = ["## Issue 11 \"Done when\", measured", "",
+           "Wall time of the whole command (interpreter start and imports included), this run.", "",
+           "| command | units | target | measured | peak (MB) | verdict |", "|---|---|---|---|---|---|"]
+    for case, units, limit in TARGETS:
+        r = rows.get((units, case))
+        if r is None:
+            out.append(f"| {case} | {units} | <= {limit:g} s | not run | - | - |")
+            continue
+        if "error" in r:
+            out.append(f"| {case} | {units} | <= {limit:g} s | {r['error']} ({r['wall']:.0f} s) | "
+                       f"{_fmt(r.get('peak_mb'), '.0f')} | missed |")
+            continue
+        ok = r["wall"] <= limit and r.get("certified")
+        verdict = "met" if ok else (f"missed by {r['wall'] - limit:.1f} s ({r['wall'] / limit:.2f} x)"
+                                    if r["wall"] > limit else "not certified")
+        if case == "CLI certify" and r["peak_mb"] > MEMORY_LIMIT_MB:
+            verdict += f"; memory over {MEMORY_LIMIT_MB:.0f} MB"
+        out.append(f"| {case} | {units} | <= {limit:g} s | {r['wall']:.1f} s | {r['peak_mb']:.0f} | {verdict} |")
+    agree = []
+    for r in results:
+        if ("riccati" in r["case"] or r["case"] == "CLI certify") and r.get("rate") is not None:
+            key = (r["units"], family(r["case"]))
+            if key in sdp:
+                d = r["rate"] - sdp[key][1]
+                agree.append(f"{r['units']} units {r['case']}: {d:+.1e} against {sdp[key][0]} "
+                             f"({'within' if abs(d) <= RATE_TOL else 'OUTSIDE'} {RATE_TOL:g})")
+    if agree:
+        out += ["", "Rate against the SDP where the SDP finished (riccati minus SDP; negative: the KYP "
+                "path certified a faster rate, both verified in numpy): " + "; ".join(agree) + "."]
+    return out + [""]
 
 
 def write_report(results, meta, path_md, path_png):
@@ -226,12 +280,18 @@ def write_report(results, meta, path_md, path_png):
         key = (r["units"], family(r["case"]))
         if ("riccati" in r["case"] or r["case"] == "CLI certify") and r.get("rate") is not None and key in sdp:
             vs = f"{r['rate'] - sdp[key][1]:+.1e} ({sdp[key][0]})"
-        lines.append(f"| {r['units']} | {r['case']} | {r.get('solver') or '-'} | {_fmt(r.get('n_solves'), 'd')} | "
+        label = r["case"] + (f" (depth {r['depth']})" if r.get("depth") is not None else "")
+        lines.append(f"| {r['units']} | {label} | {r.get('solver') or '-'} | {_fmt(r.get('n_solves'), 'd')} | "
                      f"{_fmt(r.get('seconds'), '.1f')} | {_fmt(r.get('wall'), '.1f')} | {_fmt(r.get('peak_mb'), '.0f')} | "
                      f"{rate} | {_fmt(r.get('lower_bound'), '.5f')} | {vs} |")
     lines += ["", "Targets (issue 11, benchmarks): certify with a non-commuting gain at most 5 s at 100 units, "
               "30 s at 200, 180 s at 400, each under 2 GB, the rate within 1e-3 of the SDP's where that "
-              "finishes; synthesize --structure diagonal at most 60 s at 200 units.", ""]
+              "finishes; synthesize --structure diagonal at most 60 s at 200 units; build at most 60 s at "
+              "200 units and 300 s at 400.", ""]
+    lines += done_when(results, sdp, family)
+    if meta.get("load_end"):
+        lines += [f"Load average at the end: {meta['load_end']} (2 cores shared with other engineers' jobs: "
+                  "wall times above 2 x the load-free figure are possible when the load exceeds 2).", ""]
     if meta.get("note"):
         lines += [meta["note"], ""]
     with open(path_md, "w") as fh:
@@ -294,6 +354,7 @@ def main(argv=None):
     ap.add_argument("--sdp-max", type=int, default=50, help="largest size at which SCS is tried")
     ap.add_argument("--sdp-diagonal-max", type=int, default=50,
                     help="largest size at which SCS is tried on the diagonal gain")
+    ap.add_argument("--build-min", type=int, default=100, help="smallest size at which build is run")
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--out", default=os.path.join(HERE, "bench_sdp"))
     ap.add_argument("--render", action="store_true", help="re-render the report from the .json file")
@@ -318,6 +379,8 @@ def main(argv=None):
         if u <= args.sdp_diagonal_max:
             plan.append((u, "certify diagonal K (scs SDP)"))
         plan += [(u, "CLI certify"), (u, "CLI synthesize diagonal")]
+        if u >= args.build_min:
+            plan.append((u, "CLI build"))
     results = []
     with tempfile.TemporaryDirectory() as folder:
         files = prepare({u for u, _ in plan}, folder)
@@ -328,6 +391,9 @@ def main(argv=None):
             with open(args.out + ".json", "w") as fh:
                 json.dump({"meta": meta, "results": results}, fh, indent=1)
             write_report(results, meta, args.out + ".md", None)
+    meta["load_end"] = " ".join(f"{x:.1f}" for x in os.getloadavg())
+    with open(args.out + ".json", "w") as fh:
+        json.dump({"meta": meta, "results": results}, fh, indent=1)
     write_report(results, meta, args.out + ".md", args.out + ".png")  # matplotlib only after the runs
     return 0
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
+from . import _sdp
 from .errors import DimensionError, InputError, SolverFailure
 
 __all__: list[str] = []  # private: re-exported by lurie_cert.converse
@@ -144,12 +145,8 @@ def inverse_lqr(A, B, E, *, rank_rtol=1e-8):
     ]
     for name, cons in attempts:
         prob = cp.Problem(cp.Minimize(alpha), cons)
-        try:
-            prob.solve(solver="CLARABEL")
-        except cp.error.SolverError:
-            continue
-        # "optimal_inaccurate" is a failure (never a solution): try the next normalisation
-        if prob.status == "optimal" and c.value is not None:
+        # the package's status policy (optimal_inaccurate is a failure): else the next normalisation
+        if _sdp.run(prob, "clarabel", fallback="scs").ok and c.value is not None:
             cv = c.value
             Pv = sum(cv[i] * basis[i][0] for i in range(k))
             Rv = sum(cv[i] * basis[i][1] for i in range(k))
@@ -166,12 +163,9 @@ def inverse_lqr(A, B, E, *, rank_rtol=1e-8):
     Qv_ = cp.Variable((n, n), symmetric=True)
     prob = cp.Problem(cp.Minimize(cp.sum_squares(Qv_ - Q) + 1e-6 * alpha),
                       [Qv_ >> 0, Rs >> np.eye(m), Ps >> 0, blk << alpha * np.eye(n + m)])
-    try:
-        prob.solve(solver="CLARABEL")
-    except cp.error.SolverError as exc:
-        raise SolverFailure(f"inverse LQR: the relaxed SDP failed ({exc})") from None
-    if prob.status != "optimal" or c.value is None or Qv_.value is None:
-        raise SolverFailure(f"inverse LQR: the relaxed SDP returned status {prob.status}")
+    run = _sdp.run(prob, "clarabel", fallback="scs")
+    if not run.ok or c.value is None or Qv_.value is None:
+        raise SolverFailure(f"inverse LQR: the relaxed SDP returned status {run.status} ({run.solver})")
     cv = c.value
     Pv = sum(cv[i] * basis[i][0] for i in range(k))
     Rv = sum(cv[i] * basis[i][1] for i in range(k))
@@ -298,12 +292,9 @@ def _canonical(mdl, Q, R, P):
     for cons in ([blk >> I, blk << alpha * I, Pc >> 0],
                  [Qc >> 0, Rc >> np.eye(m), blk << alpha * I, Pc >> 0]):
         prob = cp.Problem(cp.Minimize(alpha), cons)
-        try:
-            prob.solve(solver="CLARABEL")
-        except cp.error.SolverError:
-            continue
-        # "optimal_inaccurate" is a failure: the next normalisation, else the costs unchanged
-        if prob.status != "optimal" or c.value is None:
+        # the package's status policy (optimal_inaccurate is a failure): else the next
+        # normalisation, else the costs unchanged
+        if not _sdp.run(prob, "clarabel", fallback="scs").ok or c.value is None:
             continue
         tv, cvv = float(t.value), c.value
         Qn = tv * Q + sum(cvv[k] * gb[k][0] for k in range(len(gb)))

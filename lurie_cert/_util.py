@@ -2,6 +2,7 @@
 
 * :func:`readonly` freezes arrays held by result objects;
 * :func:`check_shape` raises the one error style for a wrong shape;
+* :func:`check_choice` validates an option by name (the error lists the allowed values);
 * :func:`jsonable` turns results into strict JSON data, with one
   convention: arrays become nested lists, NaN becomes ``None`` (no value),
   and infinities become the strings ``"inf"`` and ``"-inf"`` (an infinite
@@ -14,7 +15,7 @@ import math
 
 import numpy as np
 
-from .errors import DimensionError
+from .errors import DimensionError, InputError
 
 __all__: list[str] = []
 
@@ -53,3 +54,11 @@ def jsonable(obj):
             return "inf" if f > 0 else "-inf"
         return f
     return obj
+
+
+def check_choice(value, allowed, name):
+    """``value`` if it is one of ``allowed``; else :class:`InputError` (a ``ValueError``) naming
+    the option and every allowed value, so that a typo such as ``solver="clarabl"`` fails loudly."""
+    if not isinstance(value, str) or value not in allowed:
+        raise InputError(f"{name}: expected one of {', '.join(map(repr, allowed))}, found {value!r}")
+    return value

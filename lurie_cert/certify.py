@@ -5,7 +5,8 @@ inequality of :mod:`lurie_cert.multipliers` and returns the best rate whose
 certificate passed an independent numpy check:
 
 * the solver status is ``optimal`` (``optimal_inaccurate`` is a failure,
-  and so is a CVXPY ``SolverError``);
+  and so is a CVXPY ``SolverError``: the one status policy of the package,
+  ``lurie_cert._sdp.accepted``);
 * the coefficients are projected onto the exact multiplier set (``T >= 0``,
   ``h >= 0``, the Zames-Falb sum condition) and the check runs on exactly
   these numbers;
@@ -19,7 +20,7 @@ never switched silently: ``solver="auto"`` picks Clarabel for small problems
 and, for large ones, the KYP/Riccati path of :mod:`lurie_cert.kyp` (or SCS
 for systems with feedthrough), and the result says which ran.  The KYP path
 produces the same ``(P, coefficients)`` and goes through the same check and
-the same bisection (:func:`_bisect`).
+the same bisection (``lurie_cert._sdp.bisect``).
 
 :func:`vertex_lower_bound` gives the matching lower bound: linear gains
 ``phi(y) = S y`` with ``S`` diagonal in ``[m, L]`` are in the class, so the
@@ -33,13 +34,15 @@ import itertools
 import json
 import math
 import time
-import warnings
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
+from . import _sdp
+from ._util import check_choice, jsonable, readonly
 from .errors import InputError
 from .lurie import LurieSystem
 from .multipliers import (
@@ -59,59 +62,13 @@ __all__ = [
     "random_slope_nonlinearity",
 ]
 
-#: Above this many channels ``solver="auto"`` uses SCS (Clarabel factorises
-#: one dense block of the PSD cone's svec, about O(n^6); docs/design-notes.md §6).
-CLARABEL_MAX_CHANNELS = 16
-_SCS_OPTIONS = {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iters": 1500}
 #: ``solver=`` of :func:`certify_rate`: two SDP solvers and the KYP/Riccati path.
 _CERTIFY_SOLVERS = ("auto", "clarabel", "scs", "riccati")
-#: SCS: strictness asked in the feasibility form (Schur >= eps I, P >= I).
-_SCS_STRICTNESS = 1e-4
-
-
-def _rate_problem(M, P, constraints, solver):
-    """The SDP at fixed rho for the Schur matrix ``M`` of (LMI).
-
-    (LMI) is homogeneous, so it is normalised.  Clarabel (interior point):
-    maximise the slack ``t`` of ``M >= t I`` under ``trace(P) = N``, which
-    returns well-centred points.  SCS (first order): the feasibility form
-    ``M >= eps I``, ``P >= I``, which it solves much faster near the
-    boundary.  Either way the point is verified in numpy afterwards.
-    Returns ``(t, problem)`` (``t`` is None for the feasibility form).
-    """
-    import cvxpy as cp  # the SDP only: the KYP path and the numpy checks need no CVXPY
-
-    I = np.eye(M.shape[0])
-    if solver == "clarabel":
-        t = cp.Variable(name="t")
-        cons = [M >> t * I, cp.trace(P) == P.shape[0]] + constraints
-        return t, cp.Problem(cp.Maximize(t), cons)
-    cons = [M >> _SCS_STRICTNESS * I, P >> np.eye(P.shape[0])] + constraints
-    return None, cp.Problem(cp.Minimize(0), cons)
-
-
-def _slack_positive(t):
-    return t is None or (t.value is not None and t.value > 0)
 
 
 def _readonly(a):
-    a = np.array(a, dtype=float)
-    a.setflags(write=False)
-    return a
-
-
-def _jsonable(v):
-    if isinstance(v, np.ndarray):
-        return v.tolist()
-    if isinstance(v, (np.floating, np.integer)):
-        return v.item()
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    return v
+    # a read-only float copy: results never freeze (or alias) the caller's arrays
+    return readonly(np.array(a, dtype=float))
 
 
 @dataclass(frozen=True)
@@ -225,7 +182,7 @@ class Certificate:
             "bound_constant": self.bound_constant,
             "notes": list(self.notes),
         }
-        out = _jsonable(out)
+        out = jsonable(out)
         json.dumps(out)  # fail loudly here, not in the caller
         return out
 
@@ -472,13 +429,6 @@ def simulated_worst_rate(system, *, n_trials=50, n_steps=200, seed=0):
 # The SDP at fixed rho and its verification
 
 
-def _pick_solver(solver, n_channels):
-    """The SDP solver of ``solver="auto"`` for ``n_channels`` (synthesis SDPs)."""
-    if solver == "auto":
-        return "clarabel" if n_channels <= CLARABEL_MAX_CHANNELS else "scs"
-    return solver
-
-
 def _pick_certify_solver(solver, system):
     """The method of ``solver="auto"`` for certifying ``system``.
 
@@ -488,88 +438,13 @@ def _pick_certify_solver(solver, system):
     from .kyp import kyp_applicable
 
     if solver == "auto":
-        if system.n_channels <= CLARABEL_MAX_CHANNELS:
+        if system.n_channels <= _sdp.CLARABEL_MAX_CHANNELS:
             return "clarabel"
         return "riccati" if kyp_applicable(system) else "scs"
     if solver == "riccati" and not kyp_applicable(system):
         raise InputError("solver='riccati' needs a system without feedthrough (y = C x); "
                          "use 'auto', 'clarabel' or 'scs'")
     return solver
-
-
-def _run_solver(problem, solver):
-    """Solve; return ``(status, seconds)``; SolverError is a failed status."""
-    import cvxpy as cp
-
-    t0 = time.perf_counter()
-    try:
-        with warnings.catch_warnings():
-            # An inaccurate solution is rejected below; the warning is noise.
-            warnings.simplefilter("ignore")
-            if solver == "clarabel":
-                problem.solve(solver=cp.CLARABEL)
-            else:
-                problem.solve(solver=cp.SCS, warm_start=True, **_SCS_OPTIONS)
-        status = problem.status
-    except cp.error.SolverError as exc:
-        status = f"solver_error: {str(exc).splitlines()[0][:80]}"
-    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:  # numerical trouble inside a solver
-        status = f"solver_error: {type(exc).__name__}"
-    except (KeyboardInterrupt, SystemExit):
-        raise
-    except BaseException as exc:  # noqa: BLE001 -- Clarabel's Rust panics derive from BaseException
-        status = f"solver_error: {type(exc).__name__}"
-    return status, time.perf_counter() - t0
-
-
-def _verify_or_repair(P, coeffs, A_hat, B_hat, maps, rho, margin, *, max_rho=1.0, steps=30):
-    """Verify the solver's point at ``rho``; if it fails, find the smallest
-    ``rho' <= max_rho`` at which exactly this point verifies (the check is
-    monotone in rho: (LMI) and (ZF) only relax as rho grows).
-
-    First-order solvers return points that are slightly infeasible at the
-    requested rho but valid certificates at a slightly larger one.  Returns
-    a dict with the verified ``rho`` (possibly larger than asked) or None.
-    """
-    ok, margins, Pc, cc = _verify(P, coeffs, A_hat, B_hat, maps, rho, margin)
-    if ok:
-        return {"rho": rho, "P": Pc, "coeffs": cc, "margins": margins}
-    ok_hi, m_hi, P_hi, c_hi = _verify(P, coeffs, A_hat, B_hat, maps, max_rho, margin)
-    if not ok_hi:
-        return None
-    lo, hi, best = rho, max_rho, (max_rho, m_hi, P_hi, c_hi)
-    for _ in range(steps):
-        mid = 0.5 * (lo + hi)
-        ok, margins, Pc, cc = _verify(P, coeffs, A_hat, B_hat, maps, mid, margin)
-        if ok:
-            hi, best = mid, (mid, margins, Pc, cc)
-        else:
-            lo = mid
-        if hi - lo < 1e-7:
-            break
-    r, margins, Pc, cc = best
-    return {"rho": r, "P": Pc, "coeffs": cc, "margins": margins}
-
-
-class _Stats:
-    def __init__(self, name):
-        self.name = name
-        self.n_solves = 0
-        self.time = 0.0
-        self.status = None
-        self.last_status = None
-        self.extra = {}
-
-    def add(self, status, seconds):
-        self.n_solves += 1
-        self.time += seconds
-        self.last_status = status
-
-    def as_dict(self):
-        out = {"name": self.name, "status": self.status or self.last_status,
-               "solve_time": round(self.time, 4), "n_solves": self.n_solves}
-        out.update(self.extra)
-        return out
 
 
 class _FixedSystemSDP:
@@ -593,88 +468,22 @@ class _FixedSystemSDP:
         self.mv = MultiplierVariables(multiplier, maps)
         self.rho2 = cp.Parameter(nonneg=True, name="rho2")
         M = lmi_expression(self.P, self.P @ AB, self.mv.supply(), self.rho2, p)
-        self.t, self.problem = _rate_problem(M, self.P, self.mv.constraints(), solver)
+        self.t, self.problem = _sdp.rate_problem(M, self.P, self.mv.constraints(), solver)
 
     def attempt(self, rho, margin):
         """Solve at ``rho`` and verify; return a dict or None."""
         self.rho2.value = rho ** 2
         self.mv.set_rho(rho)
-        status, secs = _run_solver(self.problem, self.solver)
-        self.stats.add(status, secs)
-        if status != "optimal" or self.P.value is None or not _slack_positive(self.t):
+        run = _sdp.run(self.problem, self.solver)
+        self.stats.add(run.status, run.seconds)
+        # the status policy first (optimal_inaccurate is a failure), then the numpy check
+        if not run.ok or self.P.value is None or not _sdp.slack_positive(self.t):
             return None
-        res = _verify_or_repair(self.P.value, self.mv.value(), self.A_hat, self.B_hat, self.maps, rho, margin)
+        res = _sdp.verify_or_repair(self.P.value, self.mv.value(), self.A_hat, self.B_hat, self.maps, rho,
+                                    margin)
         if res is not None:
-            self.stats.status = status
+            self.stats.status = run.status
         return res
-
-
-def _bisect(attempt, lo, hi, tol, progress, label, *, improve=False, probe_low=True):
-    """Smallest verified rho in ``(lo, hi)``; ``lo`` is known not certifiable.
-
-    Tries ``lo + tol`` first (the lower bound is often tight; skipped when
-    ``probe_low`` is False), then bisects.
-    With ``improve=True``, ``hi`` is already certified (by a smaller
-    multiplier class or a previous gain): probe ``hi - tol``, ``hi - 2 tol``,
-    ``hi - 4 tol``, ... and give up at once if the first probe fails.
-    Feasibility is monotone in rho (larger rho relaxes (LMI) and (ZF)).
-    """
-    best = None
-    if improve:
-        # Exponential search downwards: improvements over a nested class are
-        # usually small, so this needs few solves.
-        step = tol
-        while True:
-            probe = hi - step
-            if probe <= lo:
-                break
-            res = attempt(probe)
-            _report(progress, label, probe, res)
-            if res is None or res["rho"] >= hi:
-                lo = probe
-                break
-            best, hi = res, res["rho"]
-            if res["rho"] > probe:
-                lo = probe
-                break
-            step *= 2.0
-        if best is None:
-            return None
-    probe = lo + tol
-    if probe_low and probe < hi:
-        res = attempt(probe)
-        _report(progress, label, probe, res)
-        if res is not None and res["rho"] <= probe:
-            return res
-        if res is not None and (best is None or res["rho"] < best["rho"]):
-            best, hi = res, res["rho"]
-        lo = probe
-    while hi - lo > tol:
-        mid = 0.5 * (lo + hi)
-        res = attempt(mid)
-        _report(progress, label, mid, res)
-        # A repaired point certifies a rate above mid: keep it if it is the
-        # best so far, but mid itself counts as not certified.
-        if res is not None and (best is None or res["rho"] < best["rho"]):
-            best = res
-        if res is not None and res["rho"] <= mid:
-            hi = mid
-        else:
-            lo = mid
-            if best is not None:
-                hi = min(hi, best["rho"])
-    return best
-
-
-def _report(progress, label, rho, res):
-    if progress is not None:
-        if res is None:
-            msg = "not certified"
-        elif res["rho"] > rho:
-            msg = f"not certified (the point certifies {res['rho']:.6f})"
-        else:
-            msg = "certified"
-        progress(f"{label}: rho = {rho:.6f} {msg}")
 
 
 def _system_iv(system):
@@ -686,8 +495,7 @@ def _system_iv(system):
 def _certify_iv(system, multiplier, fir_order, solver, rho_tol, margin, progress, bracket):
     _system_iv(system)
     mult = Multiplier.from_options(multiplier, fir_order)
-    if solver not in _CERTIFY_SOLVERS:
-        raise InputError(f"solver: expected one of {', '.join(map(repr, _CERTIFY_SOLVERS))}, found {solver!r}")
+    check_choice(solver, _CERTIFY_SOLVERS, "solver")
     try:
         rho_tol = float(rho_tol)
         margin = float(margin)
@@ -829,7 +637,7 @@ def certify_rate(system, *, multiplier="circle", fir_order=1, solver="auto", rho
     if fast is not None:
         return fast
     lb, s_worst = _vertex_search(system)
-    stats = _Stats(solver_name)
+    stats = _sdp.Stats(solver_name)
     base_mult = {"kind": mult.kind, "order": mult.order}
     if lb >= 1.0:
         return Certificate(
@@ -847,11 +655,11 @@ def certify_rate(system, *, multiplier="circle", fir_order=1, solver="auto", rho
         if solver_name == "riccati":
             from .kyp import KYPCertifier
 
-            return KYPCertifier(system, m, stats, verify_or_repair=_verify_or_repair, start=start)
+            return KYPCertifier(system, m, stats, verify_or_repair=_sdp.verify_or_repair, start=start)
         return _FixedSystemSDP(system, m, solver_name, stats)
 
     circle = certifier(Multiplier("circle", 0))
-    best = _bisect(lambda r: circle.attempt(r, margin), lo, hi, rho_tol, progress, "circle")
+    best = _sdp.bisect(lambda r: circle.attempt(r, margin), lo, hi, rho_tol, progress, "circle")
     best_order = 0
     notes = []
     # Zames-Falb of order 1, 2, ..., fir_order, each started from the best
@@ -861,7 +669,7 @@ def certify_rate(system, *, multiplier="circle", fir_order=1, solver="auto", rho
         if zf_hi - lo <= rho_tol:
             break
         zf = certifier(Multiplier("zames-falb", order), start=circle)
-        res = _bisect(lambda r: zf.attempt(r, margin), lo, zf_hi, rho_tol, progress,
+        res = _sdp.bisect(lambda r: zf.attempt(r, margin), lo, zf_hi, rho_tol, progress,
                       f"zames-falb order {order}", improve=best is not None)
         if res is not None:
             best, best_order = res, order

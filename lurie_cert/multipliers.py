@@ -74,6 +74,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._util import check_choice
 from .errors import InputError
 
 __all__ = [
@@ -91,6 +92,8 @@ __all__ = [
 ]
 
 _KINDS = ("circle", "zames-falb")
+#: Most Zames-Falb FIR lags accepted (the filter state grows by 2 lags x channels).
+MAX_FIR_ORDER = 8
 
 
 @dataclass(frozen=True)
@@ -110,20 +113,25 @@ class Multiplier:
     order: int
 
     @classmethod
-    def from_options(cls, multiplier, fir_order):
-        """Validate the public ``multiplier=`` and ``fir_order=`` options."""
-        if multiplier not in _KINDS:
-            raise InputError(f"multiplier: expected one of {', '.join(_KINDS)}, found {multiplier!r}")
+    def from_options(cls, multiplier: str, fir_order: int = 1) -> "Multiplier":
+        """Validate the public ``multiplier=`` and ``fir_order=`` options.
+
+        One path for both kinds: ``fir_order`` is checked the same way (an
+        integer number of lags in ``1..MAX_FIR_ORDER``) whatever the
+        multiplier, and only Zames-Falb uses it; the circle criterion has no
+        lags (order 0), so callers pass their ``fir_order`` through unchanged.
+        """
+        check_choice(multiplier, _KINDS, "multiplier")
         if isinstance(fir_order, bool) or not isinstance(fir_order, (int, np.integer)):
             raise InputError(f"fir_order: expected an integer, found {fir_order!r}")
         fir_order = int(fir_order)
-        if multiplier == "circle":
-            if fir_order != 1:
-                raise InputError("fir_order: only meaningful with multiplier='zames-falb' (leave it at 1 for 'circle')")
-            return cls("circle", 0)
-        if not 1 <= fir_order <= 8:
-            raise InputError(f"fir_order: expected 1..8 lags, found {fir_order}")
-        return cls("zames-falb", fir_order)
+        if not 1 <= fir_order <= MAX_FIR_ORDER:
+            raise InputError(f"fir_order: expected 1..{MAX_FIR_ORDER} lags, found {fir_order}")
+        return cls(multiplier, fir_order if multiplier == "zames-falb" else 0)
+
+    def options(self) -> dict:
+        """The ``multiplier=`` and ``fir_order=`` options that give back this multiplier."""
+        return {"multiplier": self.kind, "fir_order": max(self.order, 1)}
 
 
 @dataclass(frozen=True)

@@ -34,19 +34,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .certify import (
-    Certificate,
-    _Stats,
-    _bisect,
-    _jsonable,
-    _pick_solver,
-    _readonly,
-    _rate_problem,
-    _run_solver,
-    _slack_positive,
-    _verify_or_repair,
-    certify_rate,
-)
+from . import _sdp
+from ._util import check_choice, jsonable, readonly
+from .certify import Certificate, certify_rate
 from .errors import DimensionError, InputError
 from .lurie import LurieSystem, _as_matrix
 from .multipliers import Multiplier, MultiplierVariables, augment, lmi_expression, multiplier_maps
@@ -54,6 +44,9 @@ from .multipliers import Multiplier, MultiplierVariables, augment, lmi_expressio
 __all__ = ["Synthesis", "synthesize_gain"]
 
 _STRUCTURES = ("full", "diagonal", "scalar")
+#: ``solver=`` of :func:`synthesize_gain` (the synthesis SDPs; candidate gains are certified by
+#: :func:`certify_rate` with the same choice, whose "auto" uses the KYP path beyond 16 units).
+_SOLVERS = ("auto", "clarabel", "scs")
 #: Beyond this many units a diagonal K comes from the closed forms (best k I, the diagonal gain of
 #: the minimum-condition scaling) certified by the KYP path, without the SDP alternation (Clarabel
 #: up to here; an SCS alternation took over a minute at 20 units).
@@ -99,7 +92,7 @@ class Synthesis:
     solver: dict | None = None
 
     def __post_init__(self):
-        object.__setattr__(self, "gain", _readonly(self.gain))
+        object.__setattr__(self, "gain", readonly(np.array(self.gain, dtype=float)))
 
     @property
     def status(self):
@@ -120,7 +113,7 @@ class Synthesis:
 
     def to_json(self):
         """Plain dict (lists, JSON-safe)."""
-        return _jsonable({
+        return jsonable({
             "status": self.status,
             "certified": bool(self.certified),
             "rate": self.rate,
@@ -189,7 +182,7 @@ class _GainSDP:
         M = lmi_expression(P, PAB, self.mv.supply(), self.rho2, n)
         if mode == "joint":
             # Same normalisation as certification.
-            self.t, self.problem = _rate_problem(M, P, self.mv.constraints(), solver)
+            self.t, self.problem = _sdp.rate_problem(M, P, self.mv.constraints(), solver)
         else:
             # P is fixed, so the problem is not homogeneous: maximise the slack.
             self.t = cp.Variable(name="t")
@@ -211,9 +204,9 @@ class _GainSDP:
     def attempt(self, rho, margin):
         self.rho2.value = rho ** 2
         self.mv.set_rho(rho)
-        status, secs = _run_solver(self.problem, self.solver)
-        self.stats.add(status, secs)
-        if status != "optimal" or not _slack_positive(self.t):
+        run = _sdp.run(self.problem, self.solver)
+        self.stats.add(run.status, run.seconds)
+        if not run.ok or not _sdp.slack_positive(self.t):  # the status policy, then the numpy check
             return None
         try:
             K = self._gain_value()
@@ -223,7 +216,7 @@ class _GainSDP:
         if P is None or not np.all(np.isfinite(K)):
             return None
         A_hat, B_hat = augment(K, (np.eye(self.n) - K) @ self.D, self.maps)
-        res = _verify_or_repair(P, self.mv.value(), A_hat, B_hat, self.maps, rho, margin)
+        res = _sdp.verify_or_repair(P, self.mv.value(), A_hat, B_hat, self.maps, rho, margin)
         if res is not None:
             res["K"] = K
         return res
@@ -268,11 +261,9 @@ def _synthesize_iv(D, structure, multiplier, fir_order, solver, rho_tol, margin,
     D = _as_matrix(D, "D")
     if D.shape[0] != D.shape[1]:
         raise DimensionError(f"D: must be square, found {D.shape[0]}x{D.shape[1]}")
-    if structure not in _STRUCTURES:
-        raise InputError(f"structure: expected one of {', '.join(_STRUCTURES)}, found {structure!r}")
+    check_choice(structure, _STRUCTURES, "structure")
     mult = Multiplier.from_options(multiplier, fir_order)
-    if solver not in ("auto", "clarabel", "scs"):
-        raise InputError(f"solver: expected 'auto', 'clarabel' or 'scs', found {solver!r}")
+    check_choice(solver, _SOLVERS, "solver")
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
         raise InputError(f"max_iter: expected a non-negative integer, found {max_iter!r}")
     if progress is not None and not callable(progress):
@@ -280,7 +271,7 @@ def _synthesize_iv(D, structure, multiplier, fir_order, solver, rho_tol, margin,
     rho_tol, margin = float(rho_tol), float(margin)
     if not (0 < rho_tol < 0.5):
         raise InputError(f"rho_tol: expected a number in (0, 0.5), found {rho_tol}")
-    return D, mult, _pick_solver(solver, D.shape[0]), rho_tol, margin, int(max_iter)
+    return D, mult, _sdp.pick_solver(solver, D.shape[0]), rho_tol, margin, int(max_iter)
 
 
 def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, solver="auto",
@@ -322,7 +313,7 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
     D, mult, solver_name, rho_tol, margin, max_iter = _synthesize_iv(
         D, structure, multiplier, fir_order, solver, rho_tol, margin, max_iter, progress)
     n = D.shape[0]
-    stats = _Stats(solver_name)
+    stats = _sdp.Stats(solver_name)
     history = []
     # Certificates of candidate gains: "auto" picks Clarabel for small problems and
     # the KYP/Riccati path beyond (lurie_cert.kyp); an explicit SDP solver is kept.
@@ -336,7 +327,7 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
 
     def certify(K, m, *, near=None):
         sys_ = LurieSystem.from_network_error(K, D)
-        kw = {"multiplier": m.kind, "fir_order": max(m.order, 1)}
+        kw = m.options()
         if near is not None:
             c = certify_rate(sys_, bracket=(max(0.0, near - 2 * rho_tol), min(1.0, near + 2 * rho_tol)),
                              **kw, **opts)
@@ -346,7 +337,7 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
 
     def joint(m, hi, improve):
         sdp = _GainSDP(D, m, structure, solver_name, stats, mode="joint")
-        return _bisect(lambda r: sdp.attempt(r, margin), 0.0, hi, rho_tol, progress,
+        return _sdp.bisect(lambda r: sdp.attempt(r, margin), 0.0, hi, rho_tol, progress,
                        f"joint {m.kind} {structure}", improve=improve, probe_low=False)
 
     def alternate(K, cert, m):
@@ -358,7 +349,7 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
             order = cert.multiplier.get("effective_order", 0) if m.kind == "zames-falb" else 0
             step_mult = Multiplier("zames-falb", order) if order else circle
             sdp = _GainSDP(D, step_mult, structure, solver_name, stats, mode="kstep", P_fixed=cert.lyapunov)
-            res = _bisect(lambda r: sdp.attempt(r, margin), 0.0, cert.rate, rho_tol, progress,
+            res = _sdp.bisect(lambda r: sdp.attempt(r, margin), 0.0, cert.rate, rho_tol, progress,
                           f"K-step {it + 1}", improve=True, probe_low=False)
             if res is None:
                 break

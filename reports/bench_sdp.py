@@ -86,8 +86,13 @@ def plant(n_inputs, *, seed=SEED, n_states=4, radius=0.8):
 
 
 def write_case_files(units, folder):
-    """The problem file, the gain ``K* + Delta`` and the diagonal gain for ``units``; their paths."""
+    """The problem file, the gain ``K* + Delta`` and the diagonal gain for ``units``; their paths
+    (files already in ``folder`` are reused: they are deterministic)."""
     import numpy as np
+
+    names = [os.path.join(folder, f) for f in (f"random{units}.toml", f"gain{units}.npy", f"diag{units}.npy")]
+    if all(os.path.exists(f) for f in names):
+        return tuple(names)
 
     from lurie_cert.io import load_problem
     from lurie_cert.network import implicit_network
@@ -123,7 +128,9 @@ def write_case_files(units, folder):
 
 
 def run_child(argv, timeout):
-    """Run ``argv``; return ``(returncode, stdout, stderr, wall seconds, peak RSS MB)`` or a timeout."""
+    """Run ``argv``; return ``(returncode, stdout, stderr, wall seconds, peak RSS MB, CPU seconds)``
+    (returncode None on a timeout).  CPU is the child's user + system time: with one BLAS thread it
+    is what the wall time would be on an idle machine, whatever the load of the shared cores."""
     t0 = time.perf_counter()
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
@@ -136,12 +143,14 @@ def run_child(argv, timeout):
             if time.perf_counter() > deadline:
                 proc.kill()
                 _, status, usage = os.wait4(proc.pid, 0)
-                return None, "", f"timeout after {timeout:.0f} s", time.perf_counter() - t0, usage.ru_maxrss / 1024
+                return (None, "", f"timeout after {timeout:.0f} s", time.perf_counter() - t0,
+                        usage.ru_maxrss / 1024, usage.ru_utime + usage.ru_stime)
             time.sleep(0.05)
         proc.returncode = os.waitstatus_to_exitcode(status)
         out.seek(0)
         err.seek(0)
-        return proc.returncode, out.read(), err.read(), time.perf_counter() - t0, usage.ru_maxrss / 1024
+        return (proc.returncode, out.read(), err.read(), time.perf_counter() - t0, usage.ru_maxrss / 1024,
+                usage.ru_utime + usage.ru_stime)
 
 
 def run_case(units, case, files, timeout):
@@ -151,8 +160,8 @@ def run_case(units, case, files, timeout):
         solver = case.split("(")[1].split()[0].rstrip(")")
         code = API_CHILD.format(root=ROOT, problem=problem, gain=diag if "diagonal" in case else gain,
                                 solver=solver)
-        rc, out, err, wall, mb = run_child([sys.executable, "-c", code], timeout)
-        row.update(wall=wall, peak_mb=mb)
+        rc, out, err, wall, mb, cpu = run_child([sys.executable, "-c", code], timeout)
+        row.update(wall=wall, peak_mb=mb, cpu=cpu)
         res = [json.loads(line[7:]) for line in out.splitlines() if line.startswith("RESULT ")]
         if not res:
             row["error"] = (err.strip().splitlines() or ["no output"])[-1][:120]
@@ -169,8 +178,8 @@ def run_case(units, case, files, timeout):
                       "--out", os.path.join(os.path.dirname(problem), f"net{units}.npz")]
     else:
         argv = cli + ["synthesize", problem, "--structure", "diagonal", "--json"]
-    rc, out, err, wall, mb = run_child(argv, timeout)
-    row.update(wall=wall, peak_mb=mb, seconds=wall)
+    rc, out, err, wall, mb, cpu = run_child(argv, timeout)
+    row.update(wall=wall, peak_mb=mb, seconds=wall, cpu=cpu)
     if rc is None:
         row["error"] = err
         return row
@@ -204,23 +213,29 @@ def done_when(results, sdp, family):
     whole command; memory and SDP agreement for certify)."""
     rows = {(r["units"], r["case"]): r for r in results}
     out = ["## Issue 11 \"Done when\", measured", "",
-           "Wall time of the whole command (interpreter start and imports included), this run.", "",
-           "| command | units | target | measured | peak (MB) | verdict |", "|---|---|---|---|---|---|"]
+           "Wall time of the whole command (interpreter start and imports included), this run, and its "
+           "CPU time (user + system, one BLAS thread: the wall time the command needs on an idle core). "
+           "The verdict is on the wall time; where only the load made it miss, it says so.", "",
+           "| command | units | target | wall | CPU | peak (MB) | verdict |", "|---|---|---|---|---|---|---|"]
     for case, units, limit in TARGETS:
         r = rows.get((units, case))
         if r is None:
-            out.append(f"| {case} | {units} | <= {limit:g} s | not run | - | - |")
+            out.append(f"| {case} | {units} | <= {limit:g} s | not run | - | - | - |")
             continue
         if "error" in r:
             out.append(f"| {case} | {units} | <= {limit:g} s | {r['error']} ({r['wall']:.0f} s) | "
-                       f"{_fmt(r.get('peak_mb'), '.0f')} | missed |")
+                       f"{_fmt(r.get('cpu'), '.0f')} | {_fmt(r.get('peak_mb'), '.0f')} | missed |")
             continue
         ok = r["wall"] <= limit and r.get("certified")
         verdict = "met" if ok else (f"missed by {r['wall'] - limit:.1f} s ({r['wall'] / limit:.2f} x)"
                                     if r["wall"] > limit else "not certified")
+        if r["wall"] > limit and r.get("cpu") is not None:
+            verdict += ("; CPU within the target (the load)" if r["cpu"] <= limit
+                        else f"; CPU also over, by {r['cpu'] - limit:.1f} s")
         if case == "CLI certify" and r["peak_mb"] > MEMORY_LIMIT_MB:
             verdict += f"; memory over {MEMORY_LIMIT_MB:.0f} MB"
-        out.append(f"| {case} | {units} | <= {limit:g} s | {r['wall']:.1f} s | {r['peak_mb']:.0f} | {verdict} |")
+        out.append(f"| {case} | {units} | <= {limit:g} s | {r['wall']:.1f} s | {_fmt(r.get('cpu'), '.1f')} s | "
+                   f"{r['peak_mb']:.0f} | {verdict} |")
     agree = []
     for r in results:
         if ("riccati" in r["case"] or r["case"] == "CLI certify") and r.get("rate") is not None:
@@ -251,8 +266,9 @@ def write_report(results, meta, path_md, path_png):
         f"Generated by `python reports/bench_sdp.py {meta['argv']}` on {meta['date']} "
         f"({meta['cores']} cores, shared; load average {meta['load']} at the start). Each case ran in its own "
         "subprocess with one BLAS thread; *wall* is the whole subprocess (interpreter start and imports "
-        "included), *inside* the timed call alone (for the CLI rows the two are the same), *peak* the "
-        "child's maximum resident set size.", "",
+        "included), *inside* the timed call alone (for the CLI rows the two are the same), *CPU* the "
+        "child's user + system time (with one BLAS thread, what the wall time would be on an idle "
+        "machine: the cores were shared, see the load), *peak* the child's maximum resident set size.", "",
         "Problems: random 4-state MPC, input bounds only, 4 inputs (2 for 50 units) over the horizon "
         "that gives the unit count, Jacobi-scaled merged units. Gain K = K* + Delta, K* = I - 2(2I - D)^-1 "
         f"and ||Delta||_2 = {PERTURBATION} (random, seed 1): it does not commute with D, so no closed "
@@ -267,13 +283,13 @@ def write_report(results, meta, path_md, path_png):
         "CVXPY (Clarabel: interior point; SCS: first order). *vs SDP* is the riccati rate minus the "
         "SDP's rate at the same size (Clarabel where it finished, else SCS). The lower bound is the "
         "vertex bound (`vertex_lower_bound`); no certified rate can be below it.", "",
-        "| units | case | solver | solves | inside (s) | wall (s) | peak (MB) | rate | lower bound | vs SDP |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| units | case | solver | solves | inside (s) | wall (s) | CPU (s) | peak (MB) | rate | lower bound | vs SDP |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in results:
         if "error" in r:
             lines.append(f"| {r['units']} | {r['case']} | - | - | - | {_fmt(r.get('wall'), '.1f')} | "
-                         f"{_fmt(r.get('peak_mb'), '.0f')} | {r['error']} | - | - |")
+                         f"{_fmt(r.get('cpu'), '.1f')} | {_fmt(r.get('peak_mb'), '.0f')} | {r['error']} | - | - |")
             continue
         rate = "not certified" if r.get("rate") is None else f"{r['rate']:.5f}"
         vs = "-"
@@ -282,7 +298,8 @@ def write_report(results, meta, path_md, path_png):
             vs = f"{r['rate'] - sdp[key][1]:+.1e} ({sdp[key][0]})"
         label = r["case"] + (f" (depth {r['depth']})" if r.get("depth") is not None else "")
         lines.append(f"| {r['units']} | {label} | {r.get('solver') or '-'} | {_fmt(r.get('n_solves'), 'd')} | "
-                     f"{_fmt(r.get('seconds'), '.1f')} | {_fmt(r.get('wall'), '.1f')} | {_fmt(r.get('peak_mb'), '.0f')} | "
+                     f"{_fmt(r.get('seconds'), '.1f')} | {_fmt(r.get('wall'), '.1f')} | {_fmt(r.get('cpu'), '.1f')} | "
+                     f"{_fmt(r.get('peak_mb'), '.0f')} | "
                      f"{rate} | {_fmt(r.get('lower_bound'), '.5f')} | {vs} |")
     lines += ["", "Targets (issue 11, benchmarks): certify with a non-commuting gain at most 5 s at 100 units, "
               "30 s at 200, 180 s at 400, each under 2 GB, the rate within 1e-3 of the SDP's where that "
@@ -355,6 +372,11 @@ def main(argv=None):
     ap.add_argument("--sdp-diagonal-max", type=int, default=50,
                     help="largest size at which SCS is tried on the diagonal gain")
     ap.add_argument("--build-min", type=int, default=100, help="smallest size at which build is run")
+    ap.add_argument("--quick", action="store_true",
+                    help="beyond --sdp-max units only the commands of the issue's targets (CLI certify, "
+                         "synthesize diagonal, build), not the library-call rows")
+    ap.add_argument("--case-dir", help="keep the problem and gain files here and reuse them (default: a "
+                                       "temporary folder)")
     ap.add_argument("--timeout", type=float, default=900.0)
     ap.add_argument("--out", default=os.path.join(HERE, "bench_sdp"))
     ap.add_argument("--render", action="store_true", help="re-render the report from the .json file")
@@ -372,17 +394,22 @@ def main(argv=None):
                                                          "certify diagonal K (riccati)",
                                                          "certify diagonal K (clarabel SDP)")]
     for u in args.units:
-        plan.append((u, "certify (riccati)"))
+        api = not args.quick or u <= max(args.sdp_max, args.sdp_diagonal_max)
+        if api:
+            plan.append((u, "certify (riccati)"))
         if u <= args.sdp_max:
             plan.append((u, "certify (scs SDP)"))
-        plan.append((u, "certify diagonal K (riccati)"))
+        if api:
+            plan.append((u, "certify diagonal K (riccati)"))
         if u <= args.sdp_diagonal_max:
             plan.append((u, "certify diagonal K (scs SDP)"))
         plan += [(u, "CLI certify"), (u, "CLI synthesize diagonal")]
         if u >= args.build_min:
             plan.append((u, "CLI build"))
     results = []
-    with tempfile.TemporaryDirectory() as folder:
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = args.case_dir or tmp
+        os.makedirs(folder, exist_ok=True)
         files = prepare({u for u, _ in plan}, folder)
         for units, case in plan:
             r = run_case(units, case, files[units], args.timeout)

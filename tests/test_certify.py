@@ -10,6 +10,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 import lurie_cert.certify as certify_mod
 from _lurie_helpers import random_lurie_data, seed_D
 from lurie_cert.certify import (
+    Certificate,
     certify_rate,
     random_slope_nonlinearity,
     simulated_worst_rate,
@@ -201,10 +202,52 @@ def test_seed_example_numbers():
 
 # ------------------------------------------------------- never trust the solver
 
+def _solved_but_inaccurate(monkeypatch):
+    """Make every solve run for real and then report ``optimal_inaccurate``: the point is there
+    (and would verify), only the status says the solver does not vouch for it."""
+    from lurie_cert import _sdp
+
+    real = _sdp._solve_once
+
+    def inaccurate(problem, solver):
+        real(problem, solver)
+        return "optimal_inaccurate"
+
+    monkeypatch.setattr(_sdp, "_solve_once", inaccurate)
+
+
 def test_inaccurate_status_is_never_certified(monkeypatch):
-    monkeypatch.setattr(certify_mod, "_run_solver", lambda problem, solver: ("optimal_inaccurate", 0.0))
-    c = certify_rate(LurieSystem.gradient_descent(1.0, 4.0))
+    s = LurieSystem.gradient_descent(1.0, 4.0)
+    assert certify_rate(s, closed_form=False).certified  # the same SDP certifies with its real status
+    _solved_but_inaccurate(monkeypatch)
+    c = certify_rate(s, closed_form=False)
     assert not c.certified and c.rate is None and "optimal_inaccurate" in c.reason
+    assert c.solver["n_solves"] >= 1
+
+
+def test_status_policy_and_fallback(monkeypatch):
+    import cvxpy as cp
+
+    from lurie_cert import _sdp
+
+    assert _sdp.accepted("optimal")
+    for status in ("optimal_inaccurate", "infeasible", "infeasible_inaccurate", "solver_error: x", None):
+        assert not _sdp.accepted(status)
+    x = cp.Variable()
+    prob = cp.Problem(cp.Minimize(x), [x >= 1])
+    run = _sdp.run(prob, "clarabel")
+    assert run.ok and run.solver == "clarabel" and x.value == pytest.approx(1.0, abs=1e-6)
+    real = _sdp._solve_once
+
+    def clarabel_breaks(problem, solver):
+        return "solver_error: simulated" if solver == "clarabel" else real(problem, solver)
+
+    monkeypatch.setattr(_sdp, "_solve_once", clarabel_breaks)
+    assert not _sdp.run(prob, "clarabel").ok  # no fallback unless asked for
+    run = _sdp.run(prob, "clarabel", fallback="scs")
+    assert run.ok and run.solver == "scs" and x.value == pytest.approx(1.0, abs=1e-3)
+    with pytest.raises(InputError, match="'clarabel', 'scs'"):
+        _sdp.run(prob, "clarabl")
 
 
 def test_solver_error_is_not_certified(monkeypatch):
@@ -260,12 +303,31 @@ def test_certificate_object(capsys):
     assert c.reason is None
 
 
+def test_fir_order_is_one_code_path_for_both_multipliers():
+    from lurie_cert.multipliers import Multiplier
+
+    # the circle criterion has no lags: any valid fir_order gives it, so callers pass theirs through
+    assert Multiplier.from_options("circle", 1) == Multiplier.from_options("circle", 5) == Multiplier("circle", 0)
+    assert Multiplier.from_options("zames-falb", 3) == Multiplier("zames-falb", 3)
+    for m in (Multiplier("circle", 0), Multiplier("zames-falb", 2)):
+        assert Multiplier.from_options(**m.options()) == m
+    s = LurieSystem.gradient_descent(1.0, 4.0)
+    a, b = certify_rate(s, fir_order=1), certify_rate(s, fir_order=4)
+    assert a.certified and b.rate == a.rate and b.multiplier["order"] == 0 and b.multiplier["kind"] == "circle"
+
+
 def test_option_validation():
     s = LurieSystem.gradient_descent(1.0, 4.0)
-    with pytest.raises(InputError, match="multiplier"):
+    with pytest.raises(InputError, match="multiplier: expected one of 'circle', 'zames-falb', found 'zames_falb'"):
         certify_rate(s, multiplier="zames_falb")
+    with pytest.raises(ValueError, match="multiplier.*'zf3x'"):
+        certify_rate(s, multiplier="zf3x")
     with pytest.raises(InputError, match="fir_order"):
-        certify_rate(s, fir_order=2)
+        certify_rate(s, fir_order=0)  # validated for the circle too: one path for both kinds
+    with pytest.raises(InputError, match="fir_order"):
+        certify_rate(s, multiplier="zames-falb", fir_order=9)
+    with pytest.raises(InputError, match="solver: expected one of 'auto', 'clarabel', 'scs', 'riccati'"):
+        certify_rate(s, solver="clarabl")
     with pytest.raises(InputError, match="solver"):
         certify_rate(s, solver="mosek")
     with pytest.raises(InputError, match="rho_tol"):
@@ -274,3 +336,12 @@ def test_option_validation():
         certify_rate(np.eye(2))
     with pytest.raises(TypeError):
         certify_rate(s, "circle")
+
+
+def test_json_convention_is_the_package_one():
+    # one convention (lurie_cert._util.jsonable): an infinite bound is a value, "inf", and NaN is None
+    c = Certificate(False, None, math.inf, {"kind": "circle", "order": 0, "coefficients": {}}, None,
+                    {"lmi": float("nan"), "lyapunov": -math.inf}, {"name": "clarabel"}, "no certificate")
+    d = c.to_json()
+    assert d["lower_bound"] == "inf" and d["margins"] == {"lmi": None, "lyapunov": "-inf"}
+    assert json.loads(json.dumps(d, allow_nan=False)) == d

@@ -565,3 +565,23 @@ def test_cli_noise_option(files, capsys):
     assert main(["recover", "--model", str(files / "model.toml"), "--samples", str(files / "samples.csv"),
                  "--noise", "-1"]) == 2
     assert "--noise -1" in capsys.readouterr().err
+
+
+def test_inverse_lqr_refuses_an_inaccurate_solve(monkeypatch):
+    # the package's one status policy (lurie_cert._sdp): optimal_inaccurate is a failure here too
+    from lurie_cert import _sdp
+    from lurie_cert.errors import SolverFailure
+
+    real = _sdp._solve_once
+
+    def inaccurate(problem, solver):
+        real(problem, solver)
+        return "optimal_inaccurate"
+
+    a, b, q, r = 1.2, 0.7, 2.0, 0.5
+    p = scipy.linalg.solve_discrete_are([[a]], [[b]], [[q]], [[r]])[0, 0]
+    e = -b * p * a / (r + b * b * p)
+    assert inverse_lqr([[a]], [[b]], [[e]]).family_dimension == 0  # solves with the real status
+    monkeypatch.setattr(_sdp, "_solve_once", inaccurate)
+    with pytest.raises(SolverFailure, match="optimal_inaccurate"):
+        inverse_lqr([[a]], [[b]], [[e]])

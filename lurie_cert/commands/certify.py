@@ -50,7 +50,7 @@ def register(sub):
 def _fir(args):
     if args.fir_order < 1:
         raise InputError(f"--fir-order must be at least 1, found {args.fir_order}")
-    return args.fir_order if args.multiplier == "zames-falb" else 1
+    return args.fir_order  # the circle criterion has no lags and does not use it (Multiplier.from_options)
 
 
 def run(args):

@@ -46,7 +46,7 @@ def run(args):
     progress = progress_printer()
     res = synthesize_network(
         problem, formulation=args.formulation, scaling=args.scaling, structure=args.structure,
-        multiplier=args.multiplier, fir_order=args.fir_order if args.multiplier == "zames-falb" else 1,
+        multiplier=args.multiplier, fir_order=args.fir_order,
         progress=progress)
     net, syn = res.net, res.synthesis
     label = net.scaling

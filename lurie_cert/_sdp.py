@@ -121,7 +121,7 @@ def run(problem, solver: str, *, fallback: str | None = None) -> SolveRun:
     return SolveRun(status, time.perf_counter() - t0, solver)
 
 
-def rate_problem(M, P, constraints, solver: str):
+def rate_problem(M, P, constraints, solver: str) -> tuple:
     """The SDP at fixed rho for the Schur matrix ``M`` of (LMI).
 
     (LMI) is homogeneous, so it is normalised.  Clarabel (interior point):

@@ -127,7 +127,7 @@ class Certificate:
     system: LurieSystem | None = field(default=None, repr=False, compare=False)
     notes: tuple = ()
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         if self.lyapunov is not None:
             object.__setattr__(self, "lyapunov", _readonly(self.lyapunov))
         coeffs = self.multiplier.get("coefficients", {})
@@ -136,11 +136,11 @@ class Certificate:
                 coeffs[k] = _readonly(v)
 
     @property
-    def status(self):
+    def status(self) -> str:
         """``"certified"`` or ``"not certified"``."""
         return "certified" if self.certified else "not certified"
 
-    def summary(self):
+    def summary(self) -> str:
         """Human-readable summary (a few lines)."""
         kind = self.multiplier.get("kind", "?")
         order = self.multiplier.get("order", 0)
@@ -166,7 +166,7 @@ class Certificate:
         lines.extend(self.notes)
         return "\n".join(lines)
 
-    def to_json(self):
+    def to_json(self) -> dict:
         """Plain dict (lists, not arrays; JSON-safe)."""
         out = {
             "status": self.status,
@@ -282,7 +282,7 @@ def _vertex_search(system, *, max_exhaustive=16, max_evaluations=600, seed=0):
     return best, best_s
 
 
-def vertex_lower_bound(system, *, max_exhaustive=16, max_evaluations=600, seed=0):
+def vertex_lower_bound(system, *, max_exhaustive=16, max_evaluations=600, seed=0) -> float:
     """Lower bound on the worst-case rate from linear gains at the slope vertices.
 
     Parameters
@@ -307,7 +307,7 @@ def vertex_lower_bound(system, *, max_exhaustive=16, max_evaluations=600, seed=0
                           max_evaluations=max_evaluations, seed=seed)[0]
 
 
-def random_slope_nonlinearity(n_channels, slope, *, rng, n_pieces=4, scale=1.0, homogeneous=False):
+def random_slope_nonlinearity(n_channels, slope, *, rng, n_pieces=4, scale=1.0, homogeneous=False) -> Callable[[np.ndarray], np.ndarray]:
     """A random diagonal piecewise-linear nonlinearity with slopes in ``[m, L]``.
 
     Each channel is a different continuous piecewise-linear function with
@@ -383,7 +383,7 @@ def random_slope_nonlinearity(n_channels, slope, *, rng, n_pieces=4, scale=1.0, 
     return phi
 
 
-def simulated_worst_rate(system, *, n_trials=50, n_steps=200, seed=0):
+def simulated_worst_rate(system, *, n_trials=50, n_steps=200, seed=0) -> float:
     """Slowest decay seen in simulation with random slope-restricted nonlinearities.
 
     Uses positively homogeneous piecewise-linear channels (two slopes, kink at
@@ -470,7 +470,7 @@ class _FixedSystemSDP:
         M = lmi_expression(self.P, self.P @ AB, self.mv.supply(), self.rho2, p)
         self.t, self.problem = _sdp.rate_problem(M, self.P, self.mv.constraints(), solver)
 
-    def attempt(self, rho, margin):
+    def attempt(self, rho, margin) -> dict | None:
         """Solve at ``rho`` and verify; return a dict or None."""
         self.rho2.value = rho ** 2
         self.mv.set_rho(rho)
@@ -589,7 +589,7 @@ def _spectral_path(system, mult, margin):
 
 
 def certify_rate(system, *, multiplier="circle", fir_order=1, solver="auto", rho_tol=1e-4,
-                 margin=1e-8, bracket=None, progress=None, closed_form=True):
+                 margin=1e-8, bracket=None, progress=None, closed_form=True) -> Certificate:
     """Best verified exponential rate of a Lurie system over its slope class.
 
     Parameters

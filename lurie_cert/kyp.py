@@ -60,7 +60,7 @@ from .multipliers import augment, multiplier_maps, supply_matrix
 __all__ = ["riccati_lyapunov", "FrequencyResponse", "MultiplierSearch", "KYPCertifier", "kyp_applicable"]
 
 
-def kyp_applicable(system):
+def kyp_applicable(system) -> bool:
     """True when the fast path applies: no feedthrough (``y = C x``)."""
     return not system.has_feedthrough
 
@@ -69,7 +69,7 @@ def kyp_applicable(system):
 # The Lyapunov matrix for fixed multipliers: one Riccati equation
 
 
-def riccati_lyapunov(A, B, W, rho, *, eps_rel=1e-6, tol=1e-12, max_iter=40):
+def riccati_lyapunov(A, B, W, rho, *, eps_rel=1e-6, tol=1e-12, max_iter=40) -> np.ndarray | None:
     """Minimal ``P`` of (LMI) at ``rho`` for a fixed supply ``W``, or None.
 
     (LMI) reads ``[A B]' P [A B] - blkdiag(rho^2 P, 0) + W < 0``.  Divide by
@@ -608,10 +608,10 @@ class KYPCertifier:
     system : LurieSystem
         Without feedthrough.
     multiplier : Multiplier
-    stats : certify._Stats
+    stats : lurie_cert._sdp.Stats
         Solver statistics, updated in place.
     verify_or_repair : callable
-        :func:`lurie_cert.certify._verify_or_repair`.
+        ``lurie_cert._sdp.verify_or_repair``.
     start : KYPCertifier, optional
         A certifier of a smaller class (the circle) whose coefficients start
         this one (zero lags).
@@ -684,7 +684,7 @@ class KYPCertifier:
         self.n_riccati, self.riccati_time = 0, 0.0
         s.n_newton, s.n_eval, s.search_time = 0, 0, 0.0
 
-    def attempt(self, rho, margin):
+    def attempt(self, rho, margin) -> dict | None:
         """Certificate at ``rho`` (possibly repaired to a larger rate), or None."""
         t0 = time.perf_counter()
         if self.search.freq.radius >= rho:

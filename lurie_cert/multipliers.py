@@ -71,6 +71,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -162,21 +163,21 @@ class MultiplierMaps:
     G: np.ndarray
 
     @property
-    def n_psi(self):
+    def n_psi(self) -> int:
         """Filter states: lagged ``p`` and ``q`` of every channel."""
         return 2 * self.order * self.n_ch
 
     @property
-    def n_aug(self):
+    def n_aug(self) -> int:
         """Augmented state ``xi = (x, psi)``."""
         return self.n_x + self.n_psi
 
     @property
-    def nz(self):
+    def nz(self) -> int:
         return self.n_aug + self.n_ch
 
 
-def multiplier_maps(C, D, slope, order):
+def multiplier_maps(C, D, slope, order) -> MultiplierMaps:
     """Build :class:`MultiplierMaps` for a system's output side.
 
     Parameters
@@ -237,7 +238,7 @@ def multiplier_maps(C, D, slope, order):
                           tuple(Sp), tuple(Sq), F, G)
 
 
-def augment(A, B, maps):
+def augment(A, B, maps) -> tuple[np.ndarray, np.ndarray]:
     """Augmented plant ``xi+ = A_hat xi + B_hat u`` with the filter appended.
 
     Parameters
@@ -293,12 +294,12 @@ class MultiplierVariables:
             # canonicalised once per bisection.
             self.w = cp.Parameter(l, nonneg=True, name="rho_pow")
 
-    def set_rho(self, rho):
+    def set_rho(self, rho) -> None:
         """Update the rho-dependent parameters."""
         if self.maps.order:
             self.w.value = rho ** (-2.0 * np.arange(1, self.maps.order + 1))
 
-    def supply(self):
+    def supply(self) -> Any:
         """The supply matrix ``W`` (CVXPY, symmetric, ``nz x nz``)."""
         mp = self.maps
         if not mp.order:
@@ -309,7 +310,7 @@ class MultiplierVariables:
             W = W - _sym_diag(mp.Ep, mp.Sq[j], self.gp[:, j])
         return W
 
-    def constraints(self):
+    def constraints(self) -> list:
         """Constraints (ZF) of the Zames-Falb block (sign constraints are in the variables)."""
         if not self.maps.order:
             return []
@@ -319,7 +320,7 @@ class MultiplierVariables:
             self.h0 - self.g @ one - self.gp @ self.w >= 0,
         ]
 
-    def value(self):
+    def value(self) -> dict:
         """Numeric coefficients (dict of arrays) at the solver's point."""
         out = {"T": np.asarray(self.T.value, dtype=float)}
         if self.maps.order:
@@ -329,7 +330,7 @@ class MultiplierVariables:
         return out
 
 
-def zf_slack(coeffs, rho):
+def zf_slack(coeffs, rho) -> tuple[np.ndarray, np.ndarray]:
     """The slacks ``a`` and ``b`` of condition (ZF), per channel.
 
     Parameters
@@ -349,7 +350,7 @@ def zf_slack(coeffs, rho):
     return a, b
 
 
-def clean_coefficients(coeffs, rho):
+def clean_coefficients(coeffs, rho) -> dict:
     """Project solver coefficients onto the exact multiplier set.
 
     Negative entries (solver round-off) are set to zero and lag weights that
@@ -378,7 +379,7 @@ def clean_coefficients(coeffs, rho):
     return out
 
 
-def supply_matrix(coeffs, maps):
+def supply_matrix(coeffs, maps) -> np.ndarray:
     """Numeric ``W`` for given coefficients (same formula as :meth:`MultiplierVariables.supply`).
 
     Parameters
@@ -409,7 +410,7 @@ def supply_matrix(coeffs, maps):
     return W
 
 
-def lmi_expression(P, PAB, W, rho2, n_ch):
+def lmi_expression(P, PAB, W, rho2, n_ch) -> Any:
     """Schur form of (LMI): ``[[blkdiag(rho^2 P, 0) - W, (P [A B])'], [P [A B], P]]``.
 
     It is ``>= 0`` exactly when (LMI) holds (given ``P > 0``) and it is linear
@@ -437,7 +438,7 @@ def lmi_expression(P, PAB, W, rho2, n_ch):
     return cp.bmat([[top, PAB.T], [PAB, P]])
 
 
-def dissipation_matrix(P, A_hat, B_hat, W, rho):
+def dissipation_matrix(P, A_hat, B_hat, W, rho) -> tuple[np.ndarray, float]:
     """Numeric left side of (LMI); it must be negative definite.
 
     Parameters
@@ -474,7 +475,7 @@ def _sym_norm(M):
     return float(max(abs(ev[0]), abs(ev[-1]))) if ev.size else 0.0
 
 
-def verify_point(P, coeffs, A_hat, B_hat, maps, rho, margin):
+def verify_point(P, coeffs, A_hat, B_hat, maps, rho, margin) -> tuple[bool, dict, np.ndarray, dict]:
     """Independent numpy check of (LMI) at ``rho`` (no CVXPY: also used when loading files).
 
     Returns ``(ok, margins, P, coeffs)`` with the exact numbers checked.

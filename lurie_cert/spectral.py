@@ -46,7 +46,7 @@ __all__ = [
 ]
 
 
-def network_structure(system, *, tol=1e-9):
+def network_structure(system, *, tol=1e-9) -> tuple | None:
     """``(K, D, U, λ, κ)`` if ``system`` is ``e+ = K e + (I-K) D φ`` with K diagonal in D's eigenbasis.
 
     Recognised structurally: ``C = I``, no feedthrough, slope [0, 1], and
@@ -75,13 +75,13 @@ def network_structure(system, *, tol=1e-9):
     return A, D, U, lam, np.diag(Kt).copy()
 
 
-def spectral_rates(kappa, lam):
+def spectral_rates(kappa, lam) -> np.ndarray:
     """Exact worst-case rate of each 2x2 block: ``max(|κ|, |κ + (1-κ)λ|)``."""
     kappa, lam = np.asarray(kappa, float), np.asarray(lam, float)
     return np.maximum(np.abs(kappa), np.abs(kappa + (1.0 - kappa) * lam))
 
 
-def spectral_certificate(U, lam, kappa, rho):
+def spectral_certificate(U, lam, kappa, rho) -> tuple[np.ndarray, np.ndarray]:
     """Lyapunov matrix ``P = U diag(π) U'`` and multiplier ``T = I`` at rate ``rho``.
 
     ``rho`` must exceed every block's rate.  Each π_i is taken inside the
@@ -109,7 +109,7 @@ def spectral_certificate(U, lam, kappa, rho):
     return 0.5 * (P + P.T), np.ones(lam.size)
 
 
-def optimal_gain(D):
+def optimal_gain(D) -> tuple[np.ndarray, float]:
     """Fastest circle-certifiable gain among those diagonal in D's eigenbasis.
 
     Returns ``(K, rate)`` with ``K = I - 2 (2I - D)^-1``, ``rate = max |λ|/(2 - λ)``.
@@ -121,7 +121,7 @@ def optimal_gain(D):
     return K, float(spectral_rates(kappa, lam).max())
 
 
-def optimal_scalar_gain(D):
+def optimal_scalar_gain(D) -> tuple[float, float]:
     """Best ``K = k I``: minimise ``max_i max(|k|, |k + (1-k) λ_i|)`` over k.
 
     The objective is a maximum of functions linear in k on each side of

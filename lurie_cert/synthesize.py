@@ -10,7 +10,7 @@ dynamics ``e+ = K e + (I - K) D phi~(e)`` with ``phi~`` slope-restricted in
   ``P [A B] = [Z, (P - Z) D]``.  Bisect on ``rho``; ``K = P^-1 Z``.
 * ``structure="diagonal"``: two closed-form candidates, the best ``k I``
   and the diagonal gain of the minimum-condition-number scaling
-  (:func:`_scaled_diagonal_gain`, which minimises the two-vertex lower bound
+  (``_scaled_diagonal_gain``, which minimises the two-vertex lower bound
   over diagonal gains), certified like any gain; up to 16 units also the
   SDP with ``P`` and ``Z`` diagonal (then ``K = P^-1 Z`` is diagonal) -- a
   restriction, so sound -- followed by alternation: a P-step (certify the
@@ -91,15 +91,15 @@ class Synthesis:
     reason: str | None = None
     solver: dict | None = None
 
-    def __post_init__(self):
+    def __post_init__(self) -> None:
         object.__setattr__(self, "gain", readonly(np.array(self.gain, dtype=float)))
 
     @property
-    def status(self):
+    def status(self) -> str:
         """``"certified"`` or ``"not certified"``."""
         return "certified" if self.certified else "not certified"
 
-    def summary(self):
+    def summary(self) -> str:
         """Human-readable summary."""
         head = (f"synthesised {self.structure} gain K ({self.gain.shape[0]} units): "
                 + (f"certified rate {self.rate:.6g} (vertex lower bound {self.lower_bound:.6g})"
@@ -111,7 +111,7 @@ class Synthesis:
         lines.append("re-certification: " + self.certificate.summary().replace("\n", "\n  "))
         return "\n".join(lines)
 
-    def to_json(self):
+    def to_json(self) -> dict:
         """Plain dict (lists, JSON-safe)."""
         return jsonable({
             "status": self.status,
@@ -201,7 +201,7 @@ class _GainSDP:
             return np.diag(np.asarray(self.kv.value, dtype=float))
         return float(self.kv.value) * np.eye(self.n)
 
-    def attempt(self, rho, margin):
+    def attempt(self, rho, margin) -> dict | None:
         self.rho2.value = rho ** 2
         self.mv.set_rho(rho)
         run = _sdp.run(self.problem, self.solver)
@@ -275,7 +275,7 @@ def _synthesize_iv(D, structure, multiplier, fir_order, solver, rho_tol, margin,
 
 
 def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, solver="auto",
-                    rho_tol=1e-4, margin=1e-8, max_iter=6, progress=None, closed_form=True):
+                    rho_tol=1e-4, margin=1e-8, max_iter=6, progress=None, closed_form=True) -> Synthesis:
     """Fastest certified acceleration gain ``K`` for ``e+ = K e + (I - K) D phi~(e)``.
 
     Parameters

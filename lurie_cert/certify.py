@@ -601,7 +601,9 @@ def certify_rate(system, *, multiplier="circle", fir_order=1, solver="auto", rho
         and anti-causal) per channel.  Zames-Falb starts from the circle
         result and is never worse.
     fir_order : int, optional
-        Lags of the Zames-Falb FIR (only with ``"zames-falb"``).
+        Lags of the Zames-Falb FIR, 1 to 8 (default 1).  Validated the same
+        way for either multiplier; the circle criterion has no lags and does
+        not use it (:meth:`lurie_cert.multipliers.Multiplier.from_options`).
     solver : {"auto", "clarabel", "scs", "riccati"}, optional
         ``"auto"`` uses Clarabel up to 16 channels and, beyond, the KYP path
         (``"riccati"``, :mod:`lurie_cert.kyp`: multipliers searched in the

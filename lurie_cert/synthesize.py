@@ -287,7 +287,9 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
     multiplier : {"circle", "zames-falb"}, optional
         Multiplier used in synthesis and in the final certificate.
     fir_order : int, optional
-        Zames-Falb lags.
+        Lags of the Zames-Falb FIR, 1 to 8 (default 1).  Validated the same
+        way for either multiplier; the circle criterion has no lags and does
+        not use it (:meth:`lurie_cert.multipliers.Multiplier.from_options`).
     solver : {"auto", "clarabel", "scs"}, optional
     rho_tol : float, optional
         Bisection tolerance.

@@ -334,8 +334,10 @@ def write_report(results, meta, path_md, path_png):
     ax1.plot([100, 200, 400], [5, 30, 180], "k_", markersize=16, markeredgewidth=2,
              label="certify targets (issue 11)")
     ax1.plot([200], [60], "kx", markersize=8, label="synthesize target")
+    ax1.plot([200, 400], [60, 300], "k+", markersize=10, markeredgewidth=1.5, label="build targets")
     units = sorted({r["units"] for r in results})
-    ax1.set(xlabel="units", ylabel="wall time (s)", xscale="log", yscale="log", title="time")
+    ax1.set(xlabel="units", ylabel="wall time (s)", xscale="log", yscale="log",
+            title=f"wall time (2 shared cores, load {meta['load'].split()[0]} at the start)")
     ax2.set(xlabel="units", ylabel="peak RSS (MB)", xscale="log", yscale="log", title="peak memory")
     for ax in (ax1, ax2):
         ax.set_xticks(units)

@@ -8,10 +8,14 @@ dynamics ``e+ = K e + (I - K) D phi~(e)`` with ``phi~`` slope-restricted in
 * ``structure="full"``, circle: the change of variables ``Z = P K`` makes
   (LMI) linear in ``(P, Z, T)`` (docs/design-notes.md §5):
   ``P [A B] = [Z, (P - Z) D]``.  Bisect on ``rho``; ``K = P^-1 Z``.
-* ``structure="diagonal"``: the same with ``P`` and ``Z`` diagonal (then
-  ``K = P^-1 Z`` is diagonal) -- a restriction, so sound -- followed by
-  alternation: a P-step (certify the current ``K`` with a full ``P``) and a
-  K-step (``P`` fixed, (LMI) linear in ``(K, T)``).
+* ``structure="diagonal"``: two closed-form candidates, the best ``k I``
+  and the diagonal gain of the minimum-condition-number scaling
+  (``_scaled_diagonal_gain``, which minimises the two-vertex lower bound
+  over diagonal gains), certified like any gain; up to 16 units also the
+  SDP with ``P`` and ``Z`` diagonal (then ``K = P^-1 Z`` is diagonal) -- a
+  restriction, so sound -- followed by alternation: a P-step (certify the
+  current ``K`` with a full ``P``) and a K-step (``P`` fixed, (LMI) linear
+  in ``(K, T)``).
 * ``structure="scalar"`` (``K = k I``): alternation from ``K = 0``.
 * ``multiplier="zames-falb"``: start from the circle result; with a
   block-diagonal ``P = blkdiag(P_x, P_psi)`` the Zames-Falb (LMI) is still
@@ -20,30 +24,19 @@ dynamics ``e+ = K e + (I - K) D phi~(e)`` with ``phi~`` slope-restricted in
   circle gain is kept if Zames-Falb does not do better, so it is never worse.
 
 Every step is verified like a certificate, and the returned ``K`` is
-re-certified by :func:`lurie_cert.certify.certify_rate`; that rate is the
-one reported.
+re-certified by :func:`lurie_cert.certify.certify_rate` (beyond 16 units by
+its KYP/Riccati path, :mod:`lurie_cert.kyp`); that rate is the one reported.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cvxpy as cp
 import numpy as np
 
-from .certify import (
-    Certificate,
-    _Stats,
-    _bisect,
-    _jsonable,
-    _pick_solver,
-    _readonly,
-    _rate_problem,
-    _run_solver,
-    _slack_positive,
-    _verify_or_repair,
-    certify_rate,
-)
+from . import _sdp
+from ._util import check_choice, jsonable, readonly
+from .certify import Certificate, certify_rate
 from .errors import DimensionError, InputError
 from .lurie import LurieSystem, _as_matrix
 from .multipliers import Multiplier, MultiplierVariables, augment, lmi_expression, multiplier_maps
@@ -51,7 +44,13 @@ from .multipliers import Multiplier, MultiplierVariables, augment, lmi_expressio
 __all__ = ["Synthesis", "synthesize_gain"]
 
 _STRUCTURES = ("full", "diagonal", "scalar")
-_SDP_DIAGONAL_MAX = 30  # beyond this many units, diagonal K is the scalar closed form
+#: ``solver=`` of :func:`synthesize_gain` (the synthesis SDPs; candidate gains are certified by
+#: :func:`certify_rate` with the same choice, whose "auto" uses the KYP path beyond 16 units).
+_SOLVERS = ("auto", "clarabel", "scs")
+#: Beyond this many units a diagonal K comes from the closed forms (best k I, the diagonal gain of
+#: the minimum-condition scaling) certified by the KYP path, without the SDP alternation (Clarabel
+#: up to here; an SCS alternation took over a minute at 20 units).
+_SDP_DIAGONAL_MAX = 16
 
 
 @dataclass(frozen=True)
@@ -92,15 +91,15 @@ class Synthesis:
     reason: str | None = None
     solver: dict | None = None
 
-    def __post_init__(self):
-        object.__setattr__(self, "gain", _readonly(self.gain))
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "gain", readonly(np.array(self.gain, dtype=float)))
 
     @property
-    def status(self):
+    def status(self) -> str:
         """``"certified"`` or ``"not certified"``."""
         return "certified" if self.certified else "not certified"
 
-    def summary(self):
+    def summary(self) -> str:
         """Human-readable summary."""
         head = (f"synthesised {self.structure} gain K ({self.gain.shape[0]} units): "
                 + (f"certified rate {self.rate:.6g} (vertex lower bound {self.lower_bound:.6g})"
@@ -112,9 +111,9 @@ class Synthesis:
         lines.append("re-certification: " + self.certificate.summary().replace("\n", "\n  "))
         return "\n".join(lines)
 
-    def to_json(self):
+    def to_json(self) -> dict:
         """Plain dict (lists, JSON-safe)."""
-        return _jsonable({
+        return jsonable({
             "status": self.status,
             "certified": bool(self.certified),
             "rate": self.rate,
@@ -136,6 +135,8 @@ class _GainSDP:
     """
 
     def __init__(self, D, multiplier, structure, solver, stats, *, mode, P_fixed=None):
+        import cvxpy as cp  # the synthesis SDPs only
+
         n = D.shape[0]
         self.D, self.n, self.structure, self.solver, self.stats, self.mode = D, n, structure, solver, stats, mode
         maps = multiplier_maps(np.eye(n), np.zeros((n, n)), (0.0, 1.0), multiplier.order)
@@ -181,7 +182,7 @@ class _GainSDP:
         M = lmi_expression(P, PAB, self.mv.supply(), self.rho2, n)
         if mode == "joint":
             # Same normalisation as certification.
-            self.t, self.problem = _rate_problem(M, P, self.mv.constraints(), solver)
+            self.t, self.problem = _sdp.rate_problem(M, P, self.mv.constraints(), solver)
         else:
             # P is fixed, so the problem is not homogeneous: maximise the slack.
             self.t = cp.Variable(name="t")
@@ -200,12 +201,12 @@ class _GainSDP:
             return np.diag(np.asarray(self.kv.value, dtype=float))
         return float(self.kv.value) * np.eye(self.n)
 
-    def attempt(self, rho, margin):
+    def attempt(self, rho, margin) -> dict | None:
         self.rho2.value = rho ** 2
         self.mv.set_rho(rho)
-        status, secs = _run_solver(self.problem, self.solver)
-        self.stats.add(status, secs)
-        if status != cp.OPTIMAL or not _slack_positive(self.t):
+        run = _sdp.run(self.problem, self.solver)
+        self.stats.add(run.status, run.seconds)
+        if not run.ok or not _sdp.slack_positive(self.t):  # the status policy, then the numpy check
             return None
         try:
             K = self._gain_value()
@@ -215,21 +216,54 @@ class _GainSDP:
         if P is None or not np.all(np.isfinite(K)):
             return None
         A_hat, B_hat = augment(K, (np.eye(self.n) - K) @ self.D, self.maps)
-        res = _verify_or_repair(P, self.mv.value(), A_hat, B_hat, self.maps, rho, margin)
+        res = _sdp.verify_or_repair(P, self.mv.value(), A_hat, B_hat, self.maps, rho, margin)
         if res is not None:
             res["K"] = K
         return res
+
+
+def _scaled_diagonal_gain(D):
+    """A diagonal gain from the minimum-condition-number scaling of ``M = I - D``, and its bound.
+
+    With ``K = I - Omega`` diagonal, the vertices ``phi = 0`` and ``phi = identity``
+    of the slope class give ``K`` and ``I - Omega M``, so every certified rate is
+    at least ``max(max_i |1 - omega_i|, rho(I - Omega M))``, and ``Omega M`` is
+    similar to ``Omega^1/2 M Omega^1/2``.  Minimising the second term over
+    ``Omega`` is the minimum-condition-number scaling ``S`` (DESIGN-NOTES
+    section 4: ``F <= M <= kappa F`` with ``F`` diagonal); ``Omega = c S^2`` with
+    the scalar ``c`` minimising the larger of the two terms (a convex piecewise
+    linear function of ``c``, minimised at a crossing).  Returns ``(K, bound)``,
+    or ``(None, inf)`` when ``M`` is not positive definite.
+    """
+    from .network import scaling_vector
+
+    M = np.eye(D.shape[0]) - 0.5 * (D + D.T)
+    try:
+        s = scaling_vector(M, "auto")
+    except InputError:
+        return None, np.inf
+    mu = np.linalg.eigvalsh(s[:, None] * M * s[None, :])
+    if mu[0] <= 0:
+        return None, np.inf
+    d = s * s
+    pts = np.array([mu[0], mu[-1], d.min(), d.max()])
+    # |1 - c a| = |1 - c b| at c = 2 / (a + b); each |1 - c a| vanishes at 1 / a
+    cands = np.concatenate([2.0 / (pts[:, None] + pts[None, :]).ravel(), 1.0 / pts])
+
+    def bound(c):
+        return max(abs(1 - c * mu[0]), abs(1 - c * mu[-1]), float(np.abs(1 - c * d).max()))
+
+    c = min(cands, key=bound)
+    return np.diag(1.0 - c * d), bound(c)
 
 
 def _synthesize_iv(D, structure, multiplier, fir_order, solver, rho_tol, margin, max_iter, progress):
     D = _as_matrix(D, "D")
     if D.shape[0] != D.shape[1]:
         raise DimensionError(f"D: must be square, found {D.shape[0]}x{D.shape[1]}")
-    if structure not in _STRUCTURES:
-        raise InputError(f"structure: expected one of {', '.join(_STRUCTURES)}, found {structure!r}")
+    check_choice(structure, _STRUCTURES, "structure")
     mult = Multiplier.from_options(multiplier, fir_order)
-    if solver not in ("auto", "clarabel", "scs"):
-        raise InputError(f"solver: expected 'auto', 'clarabel' or 'scs', found {solver!r}")
+    check_choice(solver, _SOLVERS, "solver")
     if isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer)) or max_iter < 0:
         raise InputError(f"max_iter: expected a non-negative integer, found {max_iter!r}")
     if progress is not None and not callable(progress):
@@ -237,11 +271,11 @@ def _synthesize_iv(D, structure, multiplier, fir_order, solver, rho_tol, margin,
     rho_tol, margin = float(rho_tol), float(margin)
     if not (0 < rho_tol < 0.5):
         raise InputError(f"rho_tol: expected a number in (0, 0.5), found {rho_tol}")
-    return D, mult, _pick_solver(solver, D.shape[0]), rho_tol, margin, int(max_iter)
+    return D, mult, _sdp.pick_solver(solver, D.shape[0]), rho_tol, margin, int(max_iter)
 
 
 def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, solver="auto",
-                    rho_tol=1e-4, margin=1e-8, max_iter=6, progress=None, closed_form=True):
+                    rho_tol=1e-4, margin=1e-8, max_iter=6, progress=None, closed_form=True) -> Synthesis:
     """Fastest certified acceleration gain ``K`` for ``e+ = K e + (I - K) D phi~(e)``.
 
     Parameters
@@ -253,7 +287,9 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
     multiplier : {"circle", "zames-falb"}, optional
         Multiplier used in synthesis and in the final certificate.
     fir_order : int, optional
-        Zames-Falb lags.
+        Lags of the Zames-Falb FIR, 1 to 8 (default 1).  Validated the same
+        way for either multiplier; the circle criterion has no lags and does
+        not use it (:meth:`lurie_cert.multipliers.Multiplier.from_options`).
     solver : {"auto", "clarabel", "scs"}, optional
     rho_tol : float, optional
         Bisection tolerance.
@@ -265,10 +301,11 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
         Called with one-line strings.
     closed_form : bool, optional
         For symmetric D, start from the closed forms of
-        :mod:`lurie_cert.spectral` (full: ``K = I - 2(2I - D)^-1``; scalar and
-        diagonal: the best ``k I``), which are certified and returned
-        without SDPs except for a diagonal structure on small problems.
-        False forces the SDP synthesis.
+        :mod:`lurie_cert.spectral` (full: ``K = I - 2(2I - D)^-1``; scalar:
+        the best ``k I``; diagonal: the better certified of the best ``k I``
+        and the diagonal gain of the minimum-condition scaling), which are
+        certified and returned without synthesis SDPs except for a diagonal
+        structure up to 16 units.  False forces the SDP synthesis.
 
     Returns
     -------
@@ -278,9 +315,11 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
     D, mult, solver_name, rho_tol, margin, max_iter = _synthesize_iv(
         D, structure, multiplier, fir_order, solver, rho_tol, margin, max_iter, progress)
     n = D.shape[0]
-    stats = _Stats(solver_name)
+    stats = _sdp.Stats(solver_name)
     history = []
-    opts = {"solver": solver_name, "rho_tol": rho_tol, "margin": margin}
+    # Certificates of candidate gains: "auto" picks Clarabel for small problems and
+    # the KYP/Riccati path beyond (lurie_cert.kyp); an explicit SDP solver is kept.
+    opts = {"solver": solver, "rho_tol": rho_tol, "margin": margin}
 
     circle = Multiplier("circle", 0)
 
@@ -290,7 +329,7 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
 
     def certify(K, m, *, near=None):
         sys_ = LurieSystem.from_network_error(K, D)
-        kw = {"multiplier": m.kind, "fir_order": max(m.order, 1)}
+        kw = m.options()
         if near is not None:
             c = certify_rate(sys_, bracket=(max(0.0, near - 2 * rho_tol), min(1.0, near + 2 * rho_tol)),
                              **kw, **opts)
@@ -300,7 +339,7 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
 
     def joint(m, hi, improve):
         sdp = _GainSDP(D, m, structure, solver_name, stats, mode="joint")
-        return _bisect(lambda r: sdp.attempt(r, margin), 0.0, hi, rho_tol, progress,
+        return _sdp.bisect(lambda r: sdp.attempt(r, margin), 0.0, hi, rho_tol, progress,
                        f"joint {m.kind} {structure}", improve=improve, probe_low=False)
 
     def alternate(K, cert, m):
@@ -312,7 +351,7 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
             order = cert.multiplier.get("effective_order", 0) if m.kind == "zames-falb" else 0
             step_mult = Multiplier("zames-falb", order) if order else circle
             sdp = _GainSDP(D, step_mult, structure, solver_name, stats, mode="kstep", P_fixed=cert.lyapunov)
-            res = _bisect(lambda r: sdp.attempt(r, margin), 0.0, cert.rate, rho_tol, progress,
+            res = _sdp.bisect(lambda r: sdp.attempt(r, margin), 0.0, cert.rate, rho_tol, progress,
                           f"K-step {it + 1}", improve=True, probe_low=False)
             if res is None:
                 break
@@ -340,11 +379,20 @@ def synthesize_gain(D, *, structure="full", multiplier="circle", fir_order=1, so
         history.append({"step": label, "rate": cc.rate})
         if cc.certified:
             closed = (Kc, cc)
+        if structure == "diagonal":
+            Kd, bound = _scaled_diagonal_gain(D)
+            # Worth a certificate only if its two-vertex lower bound beats the scalar gain.
+            if Kd is not None and (closed is None or bound < closed[1].rate - rho_tol):
+                cd = certify(Kd, mult if mult.order else circle)
+                history.append({"step": "diagonal gain of the minimum-condition scaling", "rate": cd.rate})
+                if cd.certified and (closed is None or cd.rate < closed[1].rate):
+                    closed = (Kd, cd)
         # Full K: the closed form is the optimum of the circle synthesis (it
         # matches the Z = P K SDP; its rate equals its own vertex lower bound).
         # Scalar K: exact optimum over k.  Diagonal K: the SDP may improve on
         # the scalar closed form, for small problems only.
         if closed is not None and (structure != "diagonal" or n > _SDP_DIAGONAL_MAX):
+            Kc, cc = closed
             return Synthesis(True, cc.rate, cc.lower_bound, Kc, cc, structure, tuple(history), None,
                              stats.as_dict())
 

@@ -2,7 +2,7 @@
 
 * :func:`readonly` freezes arrays held by result objects;
 * :func:`check_shape` raises the one error style for a wrong shape;
-* :func:`check_choice` validates a string option by name (a typo raises);
+* :func:`check_choice` validates an option by name (the error lists the allowed values);
 * :func:`jsonable` turns results into strict JSON data, with one
   convention: arrays become nested lists, NaN becomes ``None`` (no value),
   and infinities become the strings ``"inf"`` and ``"-inf"`` (an infinite
@@ -34,20 +34,6 @@ def check_shape(arr, shape, name) -> None:
         raise DimensionError(f"{name} must have shape {tuple(shape)}, found {np.shape(arr)}")
 
 
-def check_choice(name: str, value, allowed) -> str:
-    """Return ``value`` if it is one of the strings ``allowed``, else raise naming them.
-
-    Raises :class:`~lurie_cert.errors.InputError` (a ``ValueError``) of the
-    form ``which must be one of 'first', 'sequence', found 'frist'``, so that
-    a typo in an option never passes silently (cvxpy's solver options do the
-    same).
-    """
-    allowed = tuple(allowed)
-    if not (isinstance(value, str) and value in allowed):
-        raise InputError(f"{name} must be one of {', '.join(repr(a) for a in allowed)}, found {value!r}")
-    return value
-
-
 def jsonable(obj) -> object:
     """Strict-JSON data from results: lists for arrays, None for NaN, "inf"/"-inf" for infinities."""
     if isinstance(obj, dict):
@@ -68,3 +54,11 @@ def jsonable(obj) -> object:
             return "inf" if f > 0 else "-inf"
         return f
     return obj
+
+
+def check_choice(value, allowed, name) -> str:
+    """``value`` if it is one of ``allowed``; else :class:`InputError` (a ``ValueError``) naming
+    the option and every allowed value, so that a typo such as ``solver="clarabl"`` fails loudly."""
+    if not isinstance(value, str) or value not in allowed:
+        raise InputError(f"{name}: expected one of {', '.join(map(repr, allowed))}, found {value!r}")
+    return value

@@ -168,7 +168,7 @@ def apriori_depth(net, K, P, rate, vertices, tol, *, which="first", step_bound=N
         P-norm of the change of the layer map between consecutive states,
         ``||(I-K) Zx (x+ - x)||_P``.  When given, ``warm_depth`` is computed.
     """
-    check_choice("which", which, WHICH)
+    check_choice(which, WHICH, "which")
     if not (0 < rate < 1):
         raise InputError(f"a depth bound needs a certified rate in (0, 1), found {rate}")
     if not (tol > 0 and np.isfinite(tol)):
@@ -200,7 +200,7 @@ def apriori_depth(net, K, P, rate, vertices, tol, *, which="first", step_bound=N
 
 def aposteriori_bound(net, P, rate, V_last, V_prev, *, which="first") -> np.ndarray:
     """Per-state bound on the control error from the last two iterates."""
-    check_choice("which", which, WHICH)
+    check_choice(which, WHICH, "which")
     R = _sqrtm_psd(P)
     step = np.linalg.norm((np.atleast_2d(V_last) - np.atleast_2d(V_prev)) @ R, axis=1)
     rows = slice(0, net.m) if which == "first" else slice(None)

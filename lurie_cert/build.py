@@ -185,9 +185,9 @@ class BuildResult:
 
 def _check_options(formulation, scaling, structure):
     """Validate the string options of :func:`build_network` and :func:`synthesize_network` by name."""
-    check_choice("formulation", formulation, FORMULATIONS)
-    check_choice("scaling", scaling, SCALINGS)
-    check_choice("structure", structure, STRUCTURES)
+    check_choice(formulation, FORMULATIONS, "formulation")
+    check_choice(scaling, SCALINGS, "scaling")
+    check_choice(structure, STRUCTURES, "structure")
 
 
 def _candidates(problem, formulation, scaling, structure):

@@ -134,7 +134,6 @@ def _gain(gain, p):
 
 #: ``scaling="auto"`` of certify_network: the candidates, by resolved name.
 #: K = 0 and K = k I certify best with the arithmetic centring (docs/design-notes.md §4).
-_SOLVERS = ("auto", "clarabel", "scs")  # the ``solver=`` values of lurie_cert.certify.certify_rate
 _AUTO = (("jacobi", "jacobi", "arithmetic"), ("min-condition (arithmetic)", "auto", "arithmetic"))
 
 
@@ -189,15 +188,15 @@ def certify_network(problem, *, gain=None, multiplier="circle", fir_order=1,
     -------
     NetworkCertificate
     """
-    from .certify import certify_rate, vertex_lower_bound
+    from .certify import _CERTIFY_SOLVERS, certify_rate, vertex_lower_bound
     from .multipliers import Multiplier
     from .network import FORMULATIONS, SCALINGS
 
     Multiplier.from_options(multiplier, fir_order)  # the one validation of multiplier= and fir_order=
-    check_choice("solver", solver, _SOLVERS)
-    check_choice("formulation", formulation, FORMULATIONS)
+    check_choice(solver, _CERTIFY_SOLVERS, "solver")
+    check_choice(formulation, FORMULATIONS, "formulation")
     if isinstance(scaling, str):
-        check_choice("scaling", scaling, SCALINGS)
+        check_choice(scaling, SCALINGS, "scaling")
     best = None
     for net, K in _candidates(problem, formulation, scaling, gain):
         label = net.scaling
@@ -269,11 +268,12 @@ def regional_certificate(problem, net, K, obs, *, solver="auto", states=None, sa
     (formulation, scaling and its vector) they hold for.  ``time_budget``
     (seconds) stops the search over active sets and reports the coverage.
     """
-    check_choice("solver", solver, _SOLVERS)
     import time
 
-    from .certify import certify_rate
+    from .certify import _CERTIFY_SOLVERS, certify_rate
     from .lurie import LurieSystem
+
+    check_choice(solver, _CERTIFY_SOLVERS, "solver")
 
     t0 = time.perf_counter()
     say = progress or (lambda line: None)

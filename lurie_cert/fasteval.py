@@ -245,7 +245,7 @@ def _iv(built, X, tol, dtype, backend):
     dtype = np.dtype(dtype)
     if dtype not in (np.float64, np.float32):
         raise InputError(f"dtype must be float64 or float32, found {dtype}")
-    check_choice("backend", backend, BACKENDS)
+    check_choice(backend, BACKENDS, "backend")
     return X, tol, dtype
 
 

@@ -288,7 +288,7 @@ class MPCProblem:
         if not isinstance(sys, control.StateSpace):
             raise InputError(f"expected a python-control StateSpace or TransferFunction, found {type(sys).__name__}")
         if not control.isdtime(sys, strict=True):
-            check_choice("method", method, DISCRETISATIONS)
+            check_choice(method, DISCRETISATIONS, "method")
             if dt is None:
                 raise InputError("the system is continuous-time; give dt (the sampling time) to discretise it, "
                                  "e.g. from_statespace(sys, Q, R, N=10, dt=0.05, method='zoh')")

@@ -184,10 +184,10 @@ def implicit_network(problem, *, formulation="merged", scaling="jacobi", centrin
         How ``"auto"`` centres the spectrum (see :func:`scaling_vector`):
         arithmetic is best for K = 0, geometric for the optimal gain.
     """
-    check_choice("formulation", formulation, FORMULATIONS)
-    check_choice("centring", centring, CENTRINGS)
+    check_choice(formulation, FORMULATIONS, "formulation")
+    check_choice(centring, CENTRINGS, "centring")
     if isinstance(scaling, str):
-        check_choice("scaling", scaling, SCALINGS)
+        check_choice(scaling, SCALINGS, "scaling")
     qp = as_qp(problem)
     H = np.asarray(qp.H)
     G = np.asarray(qp.G)
@@ -256,8 +256,8 @@ def scaling_vector(M, method, *, centring="arithmetic") -> np.ndarray:
       ``max |1 - μ|/(1 + μ)`` of the optimal gain (:mod:`lurie_cert.spectral`),
       giving ``(√c - 1)/(√c + 1)`` for condition number c.
     """
-    check_choice("method", method, ("jacobi", "auto"))
-    check_choice("centring", centring, CENTRINGS)
+    check_choice(method, ("jacobi", "auto"), "method")
+    check_choice(centring, CENTRINGS, "centring")
     M = np.asarray(M, dtype=float)
     d = np.diag(M)
     if np.any(d <= 1e-14 * max(1.0, np.abs(M).max())):

@@ -244,15 +244,17 @@ class ActiveSetCache:
         return int(self.sets.shape[0])
 
     @classmethod
-    def from_samples(cls, net, guesses, optimal, *, max_sets=4096, max_doubles=4_000_000, per_bucket=32,
-                     min_count=2) -> ActiveSetCache | None:
+    def from_samples(cls, net, guesses, optimal, *, max_sets=4096, max_doubles=4_000_000, per_bucket=128,
+                     min_count=1) -> ActiveSetCache | None:
         """The cache of sampled (guess pattern, optimal pattern) pairs.
 
         Keeps the most frequent optimal sets within ``max_sets`` and
         ``max_doubles`` (their laws' size); each guess pattern becomes a
         bucket listing up to ``per_bucket`` kept sets met from it at least
-        ``min_count`` times (a set met once from a bucket is as likely a tail
-        as a region), most frequent first.
+        ``min_count`` times, most frequent first.  A wrong set costs little
+        now: its law certificate fails at its first violated row, with no
+        solve; so every set met is listed (a coarse key such as the first
+        layer's pattern can lead to a hundred regions).
         """
         guesses = np.asarray(guesses, dtype=np.int8)
         optimal = np.asarray(optimal, dtype=np.int8)
@@ -282,6 +284,7 @@ class ActiveSetCache:
         if not keep.any():
             return None  # no bucket met one set twice: nothing worth guessing from
         lists = lists[keep]
+        lists = lists[:, : max(1, int((lists >= 0).sum(axis=1).max()))]  # as wide as the longest list
         # only the sets some bucket lists are worth their laws (and their load time)
         used = np.unique(lists[lists >= 0])
         remap = np.full(len(kept) + 1, -1, dtype=np.int64)
@@ -395,6 +398,12 @@ def law_certificate(pol, pat) -> dict:
         if not (lam > 0 and np.all(np.isfinite(E))):
             return none
     U = -c["Q"] - c["P"][:, A] @ E
+    if k:  # one step of iterative refinement: the certificate's constants are its residuals
+        Ru = pol.H @ U + c["Fa"] + pol.g[A].T @ E
+        HRu = _cho_solve(pol.LH, Ru)
+        dE = _cho_solve(Lg, pol.g[A] @ U - T - pol.g[A] @ HRu)
+        U = U - HRu - c["P"][:, A] @ dE
+        E = E + dE
     ex = A[pol.exact[A]]
     if ex.size:
         U[pol.var[ex]] = 0.0
@@ -735,7 +744,7 @@ class Polisher:
         by ``16 γ (1 + |t| + |ζ|)`` so that the point is strictly feasible.
 
         """
-        check_choice("singular", singular, SINGULAR)
+        check_choice(singular, SINGULAR, "singular")
         net = self.net
         X = np.atleast_2d(X)
         pattern = np.atleast_2d(pattern).copy()
@@ -778,7 +787,7 @@ class Polisher:
         the best point).  Returns a :class:`PolishResult`; states never
         certified keep ``bound = inf``.
         """
-        check_choice("singular", singular, SINGULAR)
+        check_choice(singular, SINGULAR, "singular")
         net = self.net
         X = np.atleast_2d(X)
         lo, hi = net.thresholds(X)

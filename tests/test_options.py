@@ -32,6 +32,7 @@ def built(problem):
 
 def _cases():
     from lurie_cert import bounds, build, certify_network, fasteval, network, polish
+    from lurie_cert.certify import _CERTIFY_SOLVERS
     from lurie_cert.mpc import DISCRETISATIONS, MPCProblem
 
     def continuous(method):
@@ -87,13 +88,13 @@ def _cases():
         ("certify_network multiplier", lambda pr, b, t: certify_network.certify_network(pr, multiplier=t),
          "multiplier", ("circle", "zames-falb")),
         ("certify_network solver", lambda pr, b, t: certify_network.certify_network(pr, solver=t),
-         "solver", ("auto", "clarabel", "scs")),
+         "solver", _CERTIFY_SOLVERS),
         ("certify_network formulation", lambda pr, b, t: certify_network.certify_network(pr, formulation=t),
          "formulation", network.FORMULATIONS),
         ("certify_network scaling", lambda pr, b, t: certify_network.certify_network(pr, scaling=t),
          "scaling", network.SCALINGS),
         ("regional_certificate solver", lambda pr, b, t: certify_network.regional_certificate(
-            pr, b.net, b.gain, None, solver=t), "solver", ("auto", "clarabel", "scs")),
+            pr, b.net, b.gain, None, solver=t), "solver", _CERTIFY_SOLVERS),
         ("evaluate_batch backend", lambda pr, b, t: fasteval.evaluate_batch(b, np.zeros((1, 2)), backend=t),
          "backend", fasteval.BACKENDS),
         ("BuiltNetwork.evaluate backend", lambda pr, b, t: b.evaluate(np.zeros((1, 2)), backend=t),
@@ -115,12 +116,10 @@ def test_a_typo_in_an_option_raises_naming_the_allowed_values(problem, built, la
         call(problem, built, typo)
     assert isinstance(info.value, InputError)
     msg = str(info.value)
-    # check_choice writes "which must be one of 'first', 'sequence', found 'frist'"; the multiplier
-    # validation of lurie_cert.multipliers (another module's) writes "multiplier: expected one of ...".
-    assert msg.startswith(name) and "one of" in msg, msg
-    assert repr(typo) in msg
+    assert msg.startswith(f"{name}: expected one of "), msg  # check_choice's one style
+    assert msg.endswith(f"found {typo!r}"), msg
     for value in allowed:
-        assert value in msg, (value, msg)
+        assert repr(value) in msg, (value, msg)
 
 
 def test_the_allowed_values_still_pass(problem, built):
@@ -137,10 +136,10 @@ def test_the_allowed_values_still_pass(problem, built):
 
 
 def test_check_choice():
-    assert check_choice("which", "first", ("first", "sequence")) == "first"
-    with pytest.raises(InputError, match=r"^which must be one of 'first', 'sequence', found 'frist'$"):
-        check_choice("which", "frist", ("first", "sequence"))
+    assert check_choice("first", ("first", "sequence"), "which") == "first"
+    with pytest.raises(InputError, match=r"^which: expected one of 'first', 'sequence', found 'frist'$"):
+        check_choice("frist", ("first", "sequence"), "which")
     with pytest.raises(InputError, match="found 1"):
-        check_choice("which", 1, ("first", "sequence"))  # not a string
+        check_choice(1, ("first", "sequence"), "which")  # not a string
     with pytest.raises(InputError, match=r"found \['first'\]"):
-        check_choice("which", ["first"], ("first", "sequence"))  # unhashable: still an InputError
+        check_choice(["first"], ("first", "sequence"), "which")  # unhashable: still an InputError

@@ -215,7 +215,7 @@ def load_matrix(path, name="matrix"):
             raise InputError(f"{path}: malformed .npy file ({exc})") from None
         if arr.dtype.kind not in "fiu":
             raise InputError(f"{path}: {name} must be numeric, found dtype {arr.dtype}")
-        arr = arr.astype(float)
+        arr = arr.astype(float, copy=False)  # no copy of a float64 file (1e6 states: 16 MB)
     elif suffix in (".csv", ".txt"):
         try:
             text = path.read_text()

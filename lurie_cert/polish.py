@@ -33,7 +33,8 @@ import numpy as np
 
 from . import _qp
 
-__all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns", "law_certificate"]
+__all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns", "law_certificate",
+           "law_certificates"]
 
 
 def _forward(L, R):
@@ -167,7 +168,9 @@ class ActiveSetCache:
             return
         listed = np.zeros(self.sets.shape[0], dtype=bool)
         listed[self.lists[self.lists >= 0]] = True
-        self.laws = [law_certificate(pol, pat) if ok else _no_law(pol, pat) for pat, ok in zip(self.sets, listed)]
+        self.laws = [_no_law(pol, pat) for pat in self.sets]
+        for j, law in zip(np.flatnonzero(listed), law_certificates(pol, self.sets[listed])):
+            self.laws[j] = law
         self._law_net = pol.net
         self._c_tables = None
 
@@ -431,6 +434,123 @@ def law_certificate(pol, pat):
     return {"U": U, "first": first, "E": E, "sign": pat[A].astype(float), "consts": consts, "act": act,
             "first_err": gam * np.stack([af[:, :n].sum(axis=1), af[:, n]], axis=1),
             "slack": rows.reshape(-1, n + 1), "slack_err": errs.reshape(-1, 3)}
+
+
+def law_certificates(pol, sets):
+    """:func:`law_certificate` of many sets at once (the same arithmetic, batched by active-set size).
+
+    Start-up of a network file derives every cached set's law; one set at a
+    time costs tens of small numpy calls each.  A batch whose factorisation
+    fails anywhere is redone one set at a time.
+    """
+    sets = np.asarray(sets, dtype=np.int8).reshape(-1, pol.net.n_units)
+    out = [None] * sets.shape[0]
+    ks = np.count_nonzero(sets, axis=1)
+    for k in np.unique(ks):
+        idx = np.flatnonzero(ks == k)
+        for start in range(0, idx.size, 256):
+            part = idx[start:start + 256]
+            try:
+                laws = _law_batch(pol, sets[part], int(k))
+            except np.linalg.LinAlgError:
+                laws = [law_certificate(pol, pat) for pat in sets[part]]
+            for j, law in zip(part, laws):
+                out[j] = law
+    return out
+
+
+def _law_batch(pol, sets, k):
+    net = pol.net
+    p, n, m = net.n_units, net.n, pol.m
+    n1 = n + 1
+    nu = pol.H.shape[0]
+    gam = 2.0 * pol.gamma
+    c = pol.law_data()
+    b = sets.shape[0]
+    A = np.nonzero(sets)[1].reshape(b, k)
+    pats = np.take_along_axis(sets, A, axis=1)
+    T = np.where((pats > 0)[:, :, None], c["THi"][A], c["TLo"][A])  # (b, k, n1)
+    finite = np.all(np.isfinite(T), axis=(1, 2))
+    T = np.where(np.isfinite(T), T, 0.0)
+    g, ag = pol.g, c["ag"]
+    gA = g[A]                                  # (b, k, nu)
+    PA = np.transpose(c["P"][:, A], (1, 0, 2))  # (b, nu, k)
+
+    def cho(L, B):
+        return np.linalg.solve(np.swapaxes(L, -1, -2), np.linalg.solve(L, B))
+
+    lam = np.full(b, 1.0)
+    if k:
+        Lg = np.linalg.cholesky(c["S"][A[:, :, None], A[:, None, :]])
+        E = -cho(Lg, T + c["W"][A])
+        Ls = np.linalg.cholesky(pol.M[A[:, :, None], A[:, None, :]])
+        fro = np.linalg.norm(np.linalg.inv(Ls), axis=(1, 2)) * 1.01
+        lam = 1.0 / fro ** 2 - 4 * k * _qp.EPS * pol.lam_max_M - pol.dM
+        U = -c["Q"][None] - PA @ E
+        Ru = pol.H @ U + c["Fa"] + np.swapaxes(gA, 1, 2) @ E
+        HRu = cho(pol.LH, Ru)
+        dE = cho(Lg, gA @ U - T - gA @ HRu)
+        U = U - HRu - PA @ dE
+        E = E + dE
+    else:
+        E = np.zeros((b, 0, n1))
+        U = np.repeat(-c["Q"][None], b, axis=0)
+    ex_s, ex_a = np.nonzero(pol.exact[A])
+    if ex_s.size:
+        ui = A[ex_s, ex_a]
+        vi = pol.var[ui]
+        U[ex_s, vi, :] = 0.0
+        U[ex_s, vi, n] = np.where(pats[ex_s, ex_a] > 0, pol.snap_hi[ui], pol.snap_lo[ui])
+    aU = np.abs(U)
+    aE = np.abs(E)
+    Ru = pol.H @ U + c["Fa"] + np.swapaxes(gA, 1, 2) @ E
+    ERu = gam * (c["aH"] @ aU + c["aFa"] + np.swapaxes(ag[A], 1, 2) @ aE)
+    gU = g @ U
+    agU = ag @ aU
+    up = 1 + 1e-10
+
+    def split(R, ER, scale=1.0):
+        return (scale * (np.linalg.norm(R[:, :, :n], axis=(1, 2)) + np.linalg.norm(ER[:, :, :n], axis=(1, 2))) * up,
+                scale * (np.linalg.norm(R[:, :, n], axis=1) + np.linalg.norm(ER[:, :, n], axis=1)) * up)
+
+    a_u, b_u = split(Ru, ERu, pol.inv_sqrt_lam)
+    if k:
+        gUA = np.take_along_axis(gU, A[:, :, None], axis=1)
+        agUA = np.take_along_axis(agU, A[:, :, None], axis=1)
+        a_b, b_b = split(gUA - T, gam * (agUA + np.abs(T)))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sl = np.sqrt(np.maximum(lam, 0.0))
+            consts = np.stack([(a_u / sl + a_b / lam) * up, (b_u / sl + b_b / lam) * up,
+                               (a_u + a_b / sl) * up, (b_u + b_b / sl) * up], axis=1)
+    else:
+        consts = np.stack([np.zeros(b), np.zeros(b), a_u, b_u], axis=1)
+    good = finite & (lam > 0) & np.all(np.isfinite(E), axis=(1, 2)) & np.all(np.isfinite(consts), axis=1)
+    act = gam * np.stack([aE[:, :, :n].sum(axis=2), aE[:, :, n]], axis=2)
+    rows_hi = c["THi"][None] - gU
+    rows_lo = gU - c["TLo"][None]
+    er_hi = gam * (agU + c["aTHi"][None])
+    er_lo = gam * (agU + c["aTLo"][None])
+    laws = []
+    for s in range(b):
+        pat = sets[s]
+        if not good[s]:
+            laws.append(_no_law(pol, pat))
+            continue
+        inact = pat == 0
+        hi_i = np.flatnonzero(inact & c["hi_ok"])
+        lo_i = np.flatnonzero(inact & c["lo_ok"])
+        rows = np.concatenate([rows_hi[s, hi_i], rows_lo[s, lo_i]])
+        er = np.concatenate([er_hi[s, hi_i], er_lo[s, lo_i]])
+        ar = np.abs(rows)
+        errs = np.stack([gam * ar[:, :n].sum(axis=1) + er[:, :n].sum(axis=1), gam * ar[:, n] + er[:, n],
+                         pol.sqrt_Mii[np.concatenate([hi_i, lo_i])]], axis=1)
+        first = U[s, :m]
+        af = aU[s, :m]
+        laws.append({"U": U[s], "first": first, "E": E[s], "sign": pats[s].astype(float),
+                     "consts": tuple(float(v) for v in consts[s]), "act": act[s],
+                     "first_err": gam * np.stack([af[:, :n].sum(axis=1), af[:, n]], axis=1),
+                     "slack": rows.reshape(-1, n1), "slack_err": errs.reshape(-1, 3)})
+    return laws
 
 
 def _no_law(pol, pat):

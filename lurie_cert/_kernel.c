@@ -160,8 +160,8 @@ LC_INLINE void SUF(lc_run)(const lc_dims *d, const lc_weights *w, const int p, c
                            uint8_t *polished, int32_t *solves)
 {
     /* one vector = one unit of LW states (GCC vector extension; plain SIMD) */
-    typedef REAL vr __attribute__((vector_size(LW * sizeof(REAL))));
-    typedef LC_INT vi __attribute__((vector_size(LW * sizeof(REAL))));
+    typedef REAL vr __attribute__((vector_size(LW * sizeof(REAL)), aligned(sizeof(REAL))));  /* no alignment assumed: GCC 12 -O3 merged lane stores into aligned vector stores on a misaligned stack array */
+    typedef LC_INT vi __attribute__((vector_size(LW * sizeof(REAL)), aligned(sizeof(REAL))));
     const int n = d->n, m = d->m, depth = d->depth;
     const REAL *A1 = (const REAL *)w->A1, *B1 = (const REAL *)w->B1;
     const REAL *C1 = (const REAL *)w->C1, *c0 = (const REAL *)w->c0, *L = (const REAL *)w->L;

@@ -105,3 +105,14 @@ def test_a_state_outside_the_region_is_not_certified_by_its_set():
     view = _one_set_view(built.cache, j, 1)
     _, bound, _, found = view.certify_laws(pol, np.zeros((1, 2)), built.cache.keys[:1], built.tol)
     assert not found[0] and np.isinf(bound[0])
+
+
+@needs_kernel
+@pytest.mark.parametrize("count", [1, 2, 3, 5])
+def test_batches_smaller_than_a_vector(case, count):
+    """Fewer states than SIMD lanes: parked lanes (a GCC 12 -O3 miscompilation crashed here)."""
+    name, problem, built, X = case
+    a = evaluate_batch(built, X[:count], backend="c", threads=1)
+    b = evaluate_batch(built, X[:count], backend="numpy")
+    np.testing.assert_array_equal(a.layers, b.layers)
+    assert np.abs(a.U - b.U).max() <= 1e-12 * max(1.0, np.abs(b.U).max())

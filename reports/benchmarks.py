@@ -1,25 +1,53 @@
-"""Deploy-and-measure benchmarks: writes reports/benchmarks.md and reports/figures/bench_*.png.
+"""Online speed across the benchmark suite, against DAQP, OSQP and explicit MPC, in one run.
 
-Run:  /work/venv/bin/python reports/benchmarks.py [--quick]
+Writes ``reports/benchmarks.md`` and ``reports/figures/bench_*.png`` (or the
+same names under ``--out DIR``).  Run::
 
-Sections
-1. batched certified evaluation (C kernel, numpy reference, ONNX Runtime, the
-   whole CLI command) against DAQP, OSQP and Clarabel solving the same QPs;
-2. explicit MPC (PPOPT) as the other route;
-3. depth and error against the seed paper's setting (J = 1000, cold and warm);
-4. the C export: time per call from a C driver compiled with -O2.
-The SDP-cost benchmark is in bench_sdp.md (another script).
+    OPENBLAS_NUM_THREADS=1 .venv/bin/python reports/benchmarks.py            # the whole suite
+    .venv/bin/python reports/benchmarks.py --quick                            # smoke run
+    .venv/bin/python reports/benchmarks.py --problems seed,afti16 --states-count 100000
 
-The network is the seed example built at tol 1e-6 over [-200, 200]^2 with
-lurie_cert.build.build_network when it works; otherwise (synthesis not yet
-available) the K = 0 circle-certified network (P = I), and the report says
-which.  Timings are the minimum over repeats (this machine is shared and
-noisy); the solvers are timed on a subset and reported per state.
+For every problem of ``examples/suite`` (:func:`lurie_cert.suite.suite_paths`):
+
+1. ``lurie-cert build PROBLEM --tol 1e-6 --state-box <its [meta] box>`` as a
+   subprocess (offline time, build JSON).  A problem that does not build is
+   reported with the reason the command gave (state-constrained problems
+   until issue 8 lands), and picked up automatically once it does.
+2. The same uniform states of the box, for every method below.  On
+   state-constrained problems these are feasible: the suite checks that the
+   box lies inside the feasible set (``examples/suite/README.md``), and the
+   exact solve below counts infeasible states (must be 0).
+3. Per state, 1 core each unless stated:
+
+   * the **whole command** ``lurie-cert evaluate NET.npz --states X.npy
+     --output U.npy --threads 1 --json``, wall clock of the subprocess, best
+     of 3;
+   * the **kernel** in-process (``lurie_cert.fasteval.evaluate_batch``) on
+     1 thread and on all usable cores;
+   * the **start-up**: the whole command on 1 state, with a breakdown;
+   * **DAQP**: its own timer ``info["solve_time"]`` summed over the states,
+     cold (a new ``daqp.solve`` per state), simple-bound form; and,
+     separately, the wall clock of the Python call;
+   * **OSQP**: one setup, then ``update`` + ``solve`` per state, warm
+     started, eps_abs = eps_rel = 1e-8, its own timer;
+   * **PPOPT** (explicit MPC) in a subprocess with a timeout;
+   * the **C export**, one call per state from a C driver.
+
+4. Beside them: the network's work (units, certified depth, layers, solves,
+   polished fraction) and its soundness against the exact MPC
+   (``lurie_cert.exact.solve_exact``) on a subset: the max error, and the
+   number of states whose reported bound is below their actual error (must
+   be 0).
+
+BLAS runs on one thread (threadpoolctl in-process, ``OPENBLAS_NUM_THREADS=1``
+and friends in every subprocess); ``--pin CPU`` also pins the single-core
+measurements to one CPU with ``taskset`` / ``sched_setaffinity``.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
@@ -33,318 +61,473 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-OUT = ROOT / "reports"
-FIG = OUT / "figures"
 sys.path.insert(0, str(ROOT))
 
-from lurie_cert.bounds import apriori_depth, box_vertices  # noqa: E402
 from lurie_cert.exact import solve_exact  # noqa: E402
 from lurie_cert.fasteval import evaluate_batch, kernel_status  # noqa: E402
-from lurie_cert.io import load_problem  # noqa: E402
 from lurie_cert.mpc import as_qp  # noqa: E402
-from lurie_cert.netfile import BuiltNetwork, load_network, save_network, verify_network_certificate  # noqa: E402
-from lurie_cert.network import implicit_network, unroll  # noqa: E402
+from lurie_cert.netfile import load_network  # noqa: E402
+from lurie_cert.suite import load_suite_problem, suite_paths  # noqa: E402
 
 TOL = 1e-6
-BOX = 200.0
-PAPER = ROOT / "examples" / "paper.toml"
+OSQP_EPS = 1e-8
+DAQP_INF = 1e30  # DAQP's infinity (DAQP_INF in its constants.h)
+# Issue 14's targets for the whole command on 1e6 states against DAQP's C solve time.
+TARGET = {"seed": 5.0}
+TARGET_DEFAULT = 1.0
+
+FULL = {"states": 1_000_000, "solver_states": 20_000, "exact_states": 10_000, "repeats": 3,
+        "ppopt_timeout": 600.0, "ppopt_eval": 2000, "c_seconds": 5.0, "build_samples": None}
+QUICK = {"states": 20_000, "solver_states": 500, "exact_states": 500, "repeats": 1,
+         "ppopt_timeout": 60.0, "ppopt_eval": 200, "c_seconds": 0.5, "build_samples": 200}
+QUICK_PROBLEMS = ("seed", "double_integrator", "double_integrator_state")
+
+THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+              "NUMBA_NUM_THREADS": "1"}
 
 
 # --------------------------------------------------------------------------
-# machine and network
+# machine, processes
 # --------------------------------------------------------------------------
 
-def machine():
-    cpu = platform.processor()
+def machine_info():
+    cpu = platform.processor() or "unknown"
     try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
     except OSError:
         pass
     try:
         usable = len(os.sched_getaffinity(0))
-    except AttributeError:
+    except (AttributeError, OSError):
         usable = os.cpu_count()
     blas = "unknown"
     try:
         cfg = np.__config__.CONFIG["Build Dependencies"]["blas"]
         blas = f"{cfg.get('name')} {cfg.get('version')}"
-    except Exception:
+    except Exception:  # numpy's build config layout varies between versions
         pass
     cc = shutil.which("gcc") or shutil.which("cc")
-    ccv = subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines()[0] if cc else "none"
+    ccv = (subprocess.run([cc, "--version"], capture_output=True, text=True).stdout.splitlines() or ["?"])[0] \
+        if cc else "none"
+    versions = {}
+    for mod in ("daqp", "osqp", "ppopt"):
+        try:
+            from importlib.metadata import version
+
+            versions[mod] = version(mod)
+        except Exception:  # not installed
+            versions[mod] = None
     return {"cpu": cpu, "logical_cores": os.cpu_count(), "usable_cores": usable,
-            "python": platform.python_version(), "numpy": np.__version__, "blas": blas, "cc": ccv}
+            "python": platform.python_version(), "numpy": np.__version__, "blas": blas, "cc": ccv,
+            "versions": versions, "kernel": kernel_status()}
 
 
-def circle_k0_network(problem):
-    """K = 0, P = I circle certificate: rate ||D|| (1 + 1e-6), T = 2 rate^2 I."""
-    net = implicit_network(problem, scaling="jacobi")
-    p = net.n_units
-    K, P = np.zeros((p, p)), np.eye(p)
-    rate = np.linalg.norm(net.D, 2) * (1 + 1e-6)
-    T = np.full(p, 2 * rate ** 2)
-    ok, why = verify_network_certificate(K, net.D, P, T, rate)
-    assert ok, why
-    lo, hi = np.full(net.n, -BOX), np.full(net.n, BOX)
-    b = apriori_depth(net, K, P, rate, box_vertices(lo, hi), TOL)
-    return BuiltNetwork(net, K, b.depth, rate, TOL, b.error_bound, P, T, lo, hi,
-                        {"multiplier": "circle", "rate": rate, "formulation": "merged", "scaling": "jacobi"})
-
-
-def get_network(problem, path):
+def loadavg():
     try:
-        from lurie_cert.build import build_network
-
-        built, _, _ = build_network(problem, tol=TOL, box_lo=np.full(2, -BOX), box_hi=np.full(2, BOX))
-        how = "lurie_cert.build.build_network (synthesised gain)"
-    except Exception as exc:  # synthesis module not finished yet
-        built = circle_k0_network(problem)
-        how = (f"K = 0 circle certificate with P = I (build_network unavailable: "
-               f"{type(exc).__name__}: {str(exc).splitlines()[0][:100]})")
-    save_network(path, built)
-    return load_network(path), how
+        return tuple(round(v, 2) for v in os.getloadavg())
+    except OSError:
+        return (float("nan"),) * 3
 
 
-def best_of(fn, repeats=3):
+def sub_env():
+    env = dict(os.environ)
+    env.update(THREAD_ENV)
+    return env
+
+
+def lurie_cmd():
+    exe = Path(sys.executable).with_name("lurie-cert")
+    if exe.exists():
+        return [str(exe)]
+    return [sys.executable, "-c", "import sys; from lurie_cert.cli import main; sys.exit(main())"]
+
+
+class Pinning:
+    """Optional pinning of single-core measurements to one CPU."""
+
+    def __init__(self, cpu):
+        self.cpu = cpu
+        self._saved = None
+
+    def prefix(self):
+        if self.cpu is None or not shutil.which("taskset"):
+            return []
+        return ["taskset", "-c", str(self.cpu)]
+
+    def __enter__(self):
+        if self.cpu is not None and hasattr(os, "sched_setaffinity"):
+            self._saved = os.sched_getaffinity(0)
+            os.sched_setaffinity(0, {self.cpu})
+        return self
+
+    def __exit__(self, *exc):
+        if self._saved is not None:
+            os.sched_setaffinity(0, self._saved)
+            self._saved = None
+
+
+def best_of(fn, repeats):
     best, out = np.inf, None
-    for _ in range(repeats):
+    for _ in range(max(1, repeats)):
         t = time.perf_counter()
         out = fn()
         best = min(best, time.perf_counter() - t)
     return best, out
 
 
+def box_arg(lo, hi):
+    return ",".join(f"{a:.17g}:{b:.17g}" for a, b in zip(lo, hi))
+
+
 # --------------------------------------------------------------------------
-# 1. batched evaluation vs QP solvers
+# 1. build
 # --------------------------------------------------------------------------
 
-def solver_times(qp, X, exact_u, m):
-    import daqp
-    from ctypes import c_int
-
-    H, G, F = np.array(qp.H), np.array(qp.G), np.array(qp.F)
-    Su, w = np.array(qp.S_u), np.array(qp.w)
-    rows = {}
-    # DAQP: min 1/2 u'(2H)u + (2Fx)'u, blower <= G u <= bupper
-    bl = np.full(G.shape[0], -1e30)
-    sense = np.zeros(G.shape[0], dtype=c_int)
-    H2 = 2 * H
-
-    def run_daqp():
-        U = np.empty((X.shape[0], m))
-        for i, x in enumerate(X):
-            xs, _, flag, _ = daqp.solve(H2, 2 * F @ x, G, Su @ x + w, bl, sense)
-            U[i] = xs[:m]
-        return U
-
-    rows["DAQP"] = best_of(run_daqp)
-    # OSQP: setup once, update q and u per state (warm start off: same QPs, cold)
-    import osqp
-    import scipy.sparse as sp
-
-    solver = osqp.OSQP()
-    solver.setup(sp.csc_matrix(np.triu(H2)), np.zeros(H.shape[0]), sp.csc_matrix(G),
-                 np.full(G.shape[0], -np.inf), Su @ X[0] + w, verbose=False,
-                 eps_abs=1e-9, eps_rel=1e-9, max_iter=20000, polishing=True, warm_starting=False)
-
-    def run_osqp():
-        U = np.empty((X.shape[0], m))
-        for i, x in enumerate(X):
-            solver.update(q=2 * F @ x, u=Su @ x + w)
-            U[i] = solver.solve().x[:m]
-        return U
-
-    rows["OSQP (eps 1e-9, polished)"] = best_of(run_osqp)
-    import clarabel
-
-    st = clarabel.DefaultSettings()
-    st.verbose = False
-    Pm = sp.triu(sp.csc_matrix(H2), format="csc")
-    Am = sp.csc_matrix(G)
-    cones = [clarabel.NonnegativeConeT(G.shape[0])]
-
-    def run_clarabel():
-        U = np.empty((X.shape[0], m))
-        for i, x in enumerate(X):
-            s = clarabel.DefaultSolver(Pm, 2 * F @ x, Am, Su @ x + w, cones, st)
-            U[i] = np.array(s.solve().x)[:m]
-        return U
-
-    rows["Clarabel (defaults)"] = best_of(run_clarabel, repeats=1)
-    out = {}
-    for name, (t, U) in rows.items():
-        out[name] = {"us": t / X.shape[0] * 1e6, "err": float(np.abs(U - exact_u).max())}
-    return out
+def build(path, meta, net_path, samples):
+    cmd = lurie_cmd() + ["build", str(path), "--tol", repr(TOL),
+                         f"--state-box={box_arg(meta['state_box_lo'], meta['state_box_hi'])}",
+                         "--out", str(net_path), "--json"]
+    if samples is not None:
+        cmd += ["--samples", str(samples)]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=sub_env())
+    elapsed = time.perf_counter() - t
+    try:
+        data = json.loads(proc.stdout)
+    except json.JSONDecodeError:
+        data = {}
+    if proc.returncode != 0 or not net_path.exists():
+        reason = data.get("reason") or (proc.stderr.strip().splitlines() or ["no reason given"])[-1]
+        return {"ok": False, "code": proc.returncode, "reason": reason, "seconds": elapsed, "json": data}
+    return {"ok": True, "code": 0, "seconds": elapsed, "json": data,
+            "command": " ".join(["lurie-cert"] + cmd[len(lurie_cmd()):])}
 
 
-def cli_time(net_path, states_path, out_path, repeats=3):
-    exe = Path(sys.executable).with_name("lurie-cert")
-    cmd = [str(exe), "evaluate", str(net_path), "--states", str(states_path), "--output", str(out_path),
-           "--json"]
+# --------------------------------------------------------------------------
+# 2. the network: whole command, kernel, start-up
+# --------------------------------------------------------------------------
+
+def whole_command(net_path, x_path, u_path, *, repeats, fallback, pin):
+    cmd = lurie_cmd() + ["evaluate", str(net_path), "--states", str(x_path), "--output", str(u_path),
+                         "--threads", "1", "--json"]
+    if fallback:
+        cmd += ["--fallback", "exact"]
     best, data = np.inf, None
-    for _ in range(repeats):
+    for _ in range(max(1, repeats)):
         t = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        proc = subprocess.run(pin.prefix() + cmd, capture_output=True, text=True, env=sub_env())
         el = time.perf_counter() - t
-        assert proc.returncode == 0, proc.stderr
+        if proc.returncode not in (0, 1):
+            raise RuntimeError(f"evaluate failed ({proc.returncode}): {proc.stderr.strip()}")
         best = min(best, el)
         data = json.loads(proc.stdout)
-    return best, data, " ".join(["lurie-cert"] + cmd[1:])
+    shown = ["lurie-cert"] + cmd[len(lurie_cmd()):]
+    return best, data, " ".join(pin.prefix() + shown)
 
 
-def import_overhead():
-    """Time of the CLI's imports (python start, package, load_network's verification)."""
-    code = ("import time; t=time.perf_counter(); import lurie_cert.cli as c; c.build_parser(); "
-            "t1=time.perf_counter(); import lurie_cert.multipliers; t2=time.perf_counter(); "
-            "print(t1-t, t2-t1)")
-    best = (np.inf, np.inf)
-    for _ in range(3):
-        t = time.perf_counter()
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.split()
-        total = time.perf_counter() - t
-        a, b = float(out[0]), float(out[1])
-        if total < sum(best) + 1e-9 or best[0] == np.inf:
-            best = (a, b, total)
-    return {"package_and_commands": best[0], "multipliers_cvxpy": best[1], "python_total": best[2]}
-
-
-def onnx_time(built, X):
-    try:
-        import onnxruntime as ort
-
-        from lurie_cert.export import onnx_model
-    except ImportError as exc:
-        return None, str(exc)
-    model = onnx_model(built)
-    so = ort.SessionOptions()
-    sess = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
-    t, U = best_of(lambda: sess.run(None, {"x": X})[0], repeats=2)
-    return t / X.shape[0] * 1e6, U
-
-
-# --------------------------------------------------------------------------
-# 2. explicit MPC (PPOPT)
-# --------------------------------------------------------------------------
-
-def explicit_mpc(qp, X, exact_u, m, built_bytes, timeout=900):
-    """Offline mpQP solve with PPOPT, in a subprocess (it can take minutes)."""
-    script = r"""
-import json, sys, time, pickle
+_STARTUP = r"""
+import json, sys, time
+t0 = time.perf_counter()
 import numpy as np
+t1 = time.perf_counter()
+from lurie_cert.cli import main
+from lurie_cert.commands import evaluate, evaluate_network
+t2 = time.perf_counter()
+from lurie_cert.io import load_states, save_array
+from lurie_cert.netfile import load_network
+from lurie_cert.fasteval import evaluate_batch
+t3 = time.perf_counter()
+b = load_network(sys.argv[1])
+t4 = time.perf_counter()
+X = load_states(sys.argv[2], b.n)
+r = evaluate_batch(b, X, threads=1)
+save_array(sys.argv[3], r.U)
+t5 = time.perf_counter()
+heavy = sorted(m for m in ("scipy", "cvxpy", "clarabel", "scs", "control", "matplotlib")
+               if m in sys.modules)
+print(json.dumps({"numpy": t1 - t0, "cli": t2 - t1, "evaluate_path": t3 - t2, "load_network": t4 - t3,
+                  "evaluate_one": t5 - t4, "heavy_after_phases": heavy}))
+"""
+
+
+def startup(net_path, x1_path, u1_path, *, repeats, fallback, pin):
+    """The whole command on 1 state (best of repeats), and where its time goes."""
+    t, data, _ = whole_command(net_path, x1_path, u1_path, repeats=repeats, fallback=fallback, pin=pin)
+    bare, _ = best_of(lambda: subprocess.run(pin.prefix() + [sys.executable, "-c", "pass"], env=sub_env()),
+                      repeats)
+    phases = None
+    for _ in range(max(1, repeats)):
+        proc = subprocess.run(pin.prefix() + [sys.executable, "-c", _STARTUP, str(net_path), str(x1_path),
+                                              str(u1_path)], capture_output=True, text=True, env=sub_env())
+        if proc.returncode:
+            phases = {"error": proc.stderr.strip().splitlines()[-1:]}
+            break
+        cur = json.loads(proc.stdout)
+        total = sum(v for k, v in cur.items() if k != "heavy_after_phases")
+        if phases is None or total < phases["_total"]:
+            phases = {**cur, "_total": total}
+    # modules imported by the real command (python -X importtime on the command itself)
+    cmd = [sys.executable, "-X", "importtime", "-c", "import sys; from lurie_cert.cli import main; "
+           "sys.exit(main(sys.argv[1:]))", "evaluate", str(net_path), "--states", str(x1_path), "--output",
+           str(u1_path), "--threads", "1", "--json"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=sub_env())
+    top = set()
+    for line in proc.stderr.splitlines():
+        if "|" in line and not line.startswith("import time: self"):
+            name = line.rsplit("|", 1)[1].strip()
+            top.add(name.split(".")[0])
+    heavy = sorted(top & {"scipy", "cvxpy", "clarabel", "scs", "control", "matplotlib", "numba"})
+    return {"seconds": t, "python_bare": bare, "phases": phases, "heavy_imports": heavy,
+            "json": data}
+
+
+def kernel_times(built, X, *, repeats, pin):
+    """In-process kernel, 1 thread (optionally pinned) and all usable cores; repeats shrink if slow."""
+    evaluate_batch(built, X[: min(1000, X.shape[0])], threads=1)  # load the compiled kernel first
+    with pin:
+        t1, res = best_of(lambda: evaluate_batch(built, X, threads=1), 1)
+        if t1 < 30 and repeats > 1:
+            t1b, _ = best_of(lambda: evaluate_batch(built, X, threads=1), repeats - 1)
+            t1 = min(t1, t1b)
+    reps = repeats if t1 < 30 else 1
+    tall, _ = best_of(lambda: evaluate_batch(built, X, threads=None), reps)
+    return t1, tall, res
+
+
+# --------------------------------------------------------------------------
+# 3. the QP solvers: DAQP, OSQP
+# --------------------------------------------------------------------------
+
+def solver_form(qp):
+    """The QP in the two-sided form solvers want, ``lb <= u <= ub``, ``lo(x) <= A u <= hi(x)``.
+
+    Rows of G that are ±(unit vector) with a constant right-hand side become
+    simple bounds on one variable (DAQP's and OSQP's cheapest constraints);
+    every other row that depends on u is paired with its negation, if any, into
+    one two-sided row.  Rows that do not depend on u decide feasibility only
+    and are dropped (the states are feasible; the exact solve checks it).
+    """
+    G, S, w = np.asarray(qp.G), np.asarray(qp.S_u), np.asarray(qp.w)
+    nu, n = qp.nu, qp.n
+    lb, ub = np.full(nu, -np.inf), np.full(nu, np.inf)
+    general = []
+    for i in qp.network_rows:
+        g = G[i]
+        nz = np.flatnonzero(np.abs(g) > 0)
+        if nz.size == 1 and not np.any(S[i]):
+            j, c = nz[0], g[nz[0]]
+            if c > 0:
+                ub[j] = min(ub[j], w[i] / c)
+            else:
+                lb[j] = max(lb[j], w[i] / c)
+        else:
+            general.append(i)
+    used, A, Lx, l0, Ux, u0 = set(), [], [], [], [], []
+    scale = max(1.0, np.abs(G).max(initial=0.0))
+    for k, i in enumerate(general):
+        if i in used:
+            continue
+        used.add(i)
+        partner = next((j for j in general[k + 1:] if j not in used
+                        and np.allclose(G[j], -G[i], rtol=0, atol=1e-12 * scale)), None)
+        A.append(G[i])
+        Ux.append(S[i])
+        u0.append(w[i])
+        if partner is None:
+            Lx.append(np.zeros(n))
+            l0.append(-np.inf)
+        else:
+            used.add(partner)
+            Lx.append(-S[partner])
+            l0.append(-w[partner])
+    k = len(A)
+    return {"lb": lb, "ub": ub, "A": np.array(A).reshape(k, nu), "Lx": np.array(Lx).reshape(k, n),
+            "l0": np.array(l0, dtype=float), "Ux": np.array(Ux).reshape(k, n), "u0": np.array(u0, dtype=float),
+            "simple_only": k == 0}
+
+
+def daqp_times(qp, form, X, exact_u, *, pin):
+    """DAQP, cold: a new ``daqp.solve`` per state; its own solve/setup timers and the Python call."""
+    try:
+        import daqp
+    except ImportError as exc:
+        return {"error": f"DAQP is not installed ({exc}); pip install -e '.[bench]'"}
+    from ctypes import c_int
+
+    H2 = np.ascontiguousarray(2 * np.asarray(qp.H))
+    Fx2 = X @ (2 * np.asarray(qp.F)).T
+    A = np.ascontiguousarray(form["A"])
+    k = A.shape[0]
+    fin = lambda v: np.clip(v, -DAQP_INF, DAQP_INF)  # noqa: E731
+    bu = np.hstack([np.broadcast_to(fin(form["ub"]), (X.shape[0], qp.nu)), fin(X @ form["Ux"].T + form["u0"])])
+    bl = np.hstack([np.broadcast_to(fin(form["lb"]), (X.shape[0], qp.nu)), fin(X @ form["Lx"].T + form["l0"])])
+    bu, bl = np.ascontiguousarray(bu), np.ascontiguousarray(bl)
+    sense = np.zeros(qp.nu + k, dtype=c_int)
+    m = qp.m
+    U = np.empty((X.shape[0], m))
+    solve_t = np.empty(X.shape[0])
+    setup_t = np.empty(X.shape[0])
+    flags = np.empty(X.shape[0], dtype=int)
+    iters = np.empty(X.shape[0], dtype=int)
+    with pin:
+        t = time.perf_counter()
+        for i in range(X.shape[0]):
+            xs, _, flag, info = daqp.solve(H2, Fx2[i], A, bu[i], bl[i], sense)
+            U[i] = xs[:m]
+            solve_t[i] = info["solve_time"]
+            setup_t[i] = info["setup_time"]
+            flags[i] = flag
+            iters[i] = info["iterations"]
+        wall = time.perf_counter() - t
+    ne = min(exact_u.shape[0], X.shape[0])
+    return {"states": int(X.shape[0]), "solve_us": float(solve_t.mean() * 1e6),
+            "solve_us_median": float(np.median(solve_t) * 1e6),
+            "setup_us": float(setup_t.mean() * 1e6), "python_us": float(wall / X.shape[0] * 1e6),
+            "iterations_mean": float(iters.mean()), "not_optimal": int(np.count_nonzero(flags != 1)),
+            "err": float(np.abs(U[:ne] - exact_u[:ne]).max()), "form": "simple bounds only (A empty)"
+            if k == 0 else f"simple bounds on the {qp.nu} inputs + {k} two-sided general rows"}
+
+
+def osqp_times(qp, form, X, exact_u, *, pin):
+    """OSQP: one setup, then update + solve per state, warm started, eps 1e-8; its own timers."""
+    try:
+        import osqp
+        import scipy.sparse as sp
+    except ImportError as exc:
+        return {"error": f"OSQP is not installed ({exc})"}
+    nu, m = qp.nu, qp.m
+    P = sp.csc_matrix(np.triu(2 * np.asarray(qp.H)))
+    A = sp.csc_matrix(np.vstack([np.eye(nu), form["A"]]))
+    Fx2 = X @ (2 * np.asarray(qp.F)).T
+    L = np.hstack([np.broadcast_to(form["lb"], (X.shape[0], nu)), X @ form["Lx"].T + form["l0"]])
+    Uu = np.hstack([np.broadcast_to(form["ub"], (X.shape[0], nu)), X @ form["Ux"].T + form["u0"]])
+    solver = osqp.OSQP()
+    solver.setup(P, Fx2[0], A, L[0], Uu[0], verbose=False, eps_abs=OSQP_EPS, eps_rel=OSQP_EPS,
+                 max_iter=200000, polishing=False, warm_starting=True)
+    state_dependent = not form["simple_only"]
+    U = np.empty((X.shape[0], m))
+    own = np.empty(X.shape[0])
+    status = np.empty(X.shape[0], dtype=int)
+    iters = np.empty(X.shape[0], dtype=int)
+    with pin:
+        t = time.perf_counter()
+        for i in range(X.shape[0]):
+            if state_dependent:
+                solver.update(q=Fx2[i], l=L[i], u=Uu[i])
+            else:
+                solver.update(q=Fx2[i])
+            r = solver.solve()
+            U[i] = r.x[:m]
+            info = r.info
+            own[i] = info.solve_time + info.update_time + info.polish_time
+            status[i] = info.status_val
+            iters[i] = info.iter
+        wall = time.perf_counter() - t
+    ne = min(exact_u.shape[0], X.shape[0])
+    return {"states": int(X.shape[0]), "own_us": float(own.mean() * 1e6), "python_us": float(wall / X.shape[0] * 1e6),
+            "iterations_mean": float(iters.mean()), "not_solved": int(np.count_nonzero(status != 1)),
+            "err": float(np.abs(U[:ne] - exact_u[:ne]).max())}
+
+
+# --------------------------------------------------------------------------
+# 4. explicit MPC (PPOPT)
+# --------------------------------------------------------------------------
+
+_PPOPT = r"""
+import json, sys, time
+import numpy as np
+d = np.load(sys.argv[1])
+t = time.perf_counter()
 from ppopt.mpqp_program import MPQP_Program
 from ppopt.mp_solvers.solve_mpqp import solve_mpqp, mpqp_algorithm
-d = np.load(sys.argv[1])
-At = np.vstack([np.eye(2), -np.eye(2)]); bt = np.full((4, 1), float(d["box"]))
+t_import = time.perf_counter() - t
+# PPOPT: min 1/2 u'Q u + theta'H'u + c'u  s.t.  A u <= b + F theta,  A_t theta <= b_t.
+# Ours: min u'Hu + 2(Fx)'u  s.t.  G u <= w + S_u x  (Q = 2H, H_ppopt = 2F).
+t = time.perf_counter()
 prog = MPQP_Program(d["G"], d["w"].reshape(-1, 1), np.zeros((d["H"].shape[0], 1)), 2 * d["F"], 2 * d["H"],
-                    At, bt, d["Su"])
-alg = getattr(mpqp_algorithm, sys.argv[3])
-t = time.perf_counter(); sol = solve_mpqp(prog, alg); off = time.perf_counter() - t
+                    d["At"], d["bt"].reshape(-1, 1), d["S"])
+sol = solve_mpqp(prog, getattr(mpqp_algorithm, sys.argv[3]))
+offline = time.perf_counter() - t
 regs = sol.critical_regions
 m = int(d["m"])
-# PPOPT CriticalRegion: law u(theta) = A theta + b, region E theta <= f
-E = [np.asarray(r.A)[:m] for r in regs]; f = [np.asarray(r.b)[:m] for r in regs]
-A = [np.asarray(r.E) for r in regs]; b = [np.asarray(r.f) for r in regs]
 X = d["X"]
 t = time.perf_counter()
-U = np.array([np.asarray(sol.evaluate(x.reshape(-1, 1)))[:m].ravel() for x in X[:int(d["k"])]])
-per = (time.perf_counter() - t) / int(d["k"])
-np.savez(sys.argv[2], U=U, off=off, per=per, n_regions=len(regs),
-         bytes_law=sum(a.size + bb.size + e.size + ff.size for a, bb, e, ff in zip(A, b, E, f)) * 8,
-         **{f"A{i}": a for i, a in enumerate(A)}, **{f"b{i}": bb for i, bb in enumerate(b)},
-         **{f"E{i}": e for i, e in enumerate(E)}, **{f"f{i}": ff for i, ff in enumerate(f)})
+U = np.array([np.asarray(sol.evaluate(x.reshape(-1, 1))).ravel()[:m] for x in X])
+per = (time.perf_counter() - t) / max(1, X.shape[0])
+out = {"offline": offline, "import": t_import, "per": per, "U": U, "regions": len(regs)}
+for i, r in enumerate(regs):
+    out[f"LA{i}"] = np.asarray(r.A)[:m]
+    out[f"Lb{i}"] = np.asarray(r.b).ravel()[:m]
+    out[f"RE{i}"] = np.asarray(r.E)
+    out[f"Rf{i}"] = np.asarray(r.f).ravel()
+np.savez(sys.argv[2], **out)
 """
+
+
+def ppopt_run(qp, meta, X_eval, X_locate, exact_eval, exact_locate, *, timeout, algorithm="graph"):
+    """Explicit MPC with PPOPT, offline and online, in a subprocess with a timeout."""
     try:
         import ppopt  # noqa: F401
     except ImportError as exc:
-        return {"error": f"PPOPT is not installed ({exc})"}
+        return {"error": f"PPOPT is not installed ({exc}); `pip install ppopt`"}
+    G, S, w = np.asarray(qp.G), np.asarray(qp.S_u), np.asarray(qp.w)
+    rows, srows = qp.network_rows, qp.state_only_rows
+    n = qp.n
+    lo, hi = np.asarray(meta["state_box_lo"]), np.asarray(meta["state_box_hi"])
+    # the parameter set: the state box, and the rows that do not depend on u (-S x <= w)
+    At = np.vstack([np.eye(n), -np.eye(n)] + ([-S[srows]] if srows.size else []))
+    bt = np.concatenate([hi, -lo] + ([w[srows]] if srows.size else []))
     with tempfile.TemporaryDirectory() as tmp:
         inp, out, src = Path(tmp) / "in.npz", Path(tmp) / "out.npz", Path(tmp) / "run.py"
-        np.savez(inp, G=np.array(qp.G), w=np.array(qp.w), H=np.array(qp.H), F=np.array(qp.F),
-                 Su=np.array(qp.S_u), box=BOX, m=m, X=X, k=min(2000, X.shape[0]))
-        src.write_text(script)
-        alg = "graph"
+        np.savez(inp, G=G[rows], w=w[rows], S=S[rows], H=np.asarray(qp.H), F=np.asarray(qp.F), At=At, bt=bt,
+                 m=qp.m, X=X_eval)
+        src.write_text(_PPOPT)
+        t = time.perf_counter()
         try:
-            proc = subprocess.run([sys.executable, str(src), str(inp), str(out), alg], capture_output=True,
-                                  text=True, timeout=timeout)
+            proc = subprocess.run([sys.executable, str(src), str(inp), str(out), algorithm], capture_output=True,
+                                  text=True, timeout=timeout, env=sub_env())
         except subprocess.TimeoutExpired:
-            return {"error": f"PPOPT ({alg}) did not finish within {timeout} s"}
+            return {"error": f"did not finish within {timeout:.0f} s", "timeout": True}
+        wall = time.perf_counter() - t
         if proc.returncode != 0:
-            return {"error": f"PPOPT failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else '?'}"}
+            last = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "no message"
+            return {"error": f"PPOPT failed: {last[:200]}"}
         z = np.load(out)
-        k = z["U"].shape[0]
-        res = {"algorithm": alg, "offline_s": float(z["off"]), "regions": int(z["n_regions"]),
-               "bytes": int(z["bytes_law"]), "ppopt_eval_us": float(z["per"]) * 1e6,
-               "err": float(np.abs(z["U"] - exact_u[:k]).max()), "k": k}
-        # vectorised point location in numpy (sequential search over the regions)
-        regs = [(z[f"A{i}"], z[f"b{i}"].ravel(), z[f"E{i}"], z[f"f{i}"].ravel()) for i in range(res["regions"])]
+        k = int(z["regions"])
+        res = {"algorithm": algorithm, "offline_s": float(z["offline"]), "wall_s": wall, "regions": k,
+               "evaluate_us": float(z["per"]) * 1e6, "evaluate_states": int(X_eval.shape[0]),
+               "evaluate_err": float(np.abs(z["U"] - exact_eval).max()) if k else float("nan")}
+        regs = [(z[f"RE{i}"], z[f"Rf{i}"], z[f"LA{i}"], z[f"Lb{i}"]) for i in range(k)]
+    res["bytes"] = int(sum(E.size + f.size + LA.size + Lb.size for E, f, LA, Lb in regs) * 8)
 
-        def locate():
-            U = np.full((X.shape[0], m), np.nan)
-            todo = np.arange(X.shape[0])
-            for A, b, E, f in regs:
-                if todo.size == 0:
-                    break
-                inside = np.all(X[todo] @ A.T <= b + 1e-9, axis=1)
-                hit = todo[inside]
-                U[hit] = X[hit] @ E.T + f
-                todo = todo[~inside]
-            return U
+    def locate():
+        # sequential search over the regions, vectorised over the batch of states
+        U = np.full((X_locate.shape[0], qp.m), np.nan)
+        todo = np.arange(X_locate.shape[0])
+        for E, f, LA, Lb in regs:
+            if todo.size == 0:
+                break
+            inside = np.all(X_locate[todo] @ E.T <= f + 1e-9, axis=1)
+            hit = todo[inside]
+            U[hit] = X_locate[hit] @ LA.T + Lb
+            todo = todo[~inside]
+        return U
 
-        t, U = best_of(locate, repeats=2)
-        res["numpy_locate_us"] = t / X.shape[0] * 1e6
-        res["numpy_locate_err"] = float(np.nanmax(np.abs(U - exact_u)))
-        res["numpy_unlocated"] = int(np.isnan(U).any(axis=1).sum())
-        res["network_bytes"] = built_bytes
-        return res
-
-
-# --------------------------------------------------------------------------
-# 3. the seed's setting
-# --------------------------------------------------------------------------
-
-def seed_setting(problem, built, m):
-    from lurie_cert.examples.paper import paper_network
-
-    pnet = paper_network(problem)
-    A, B = np.asarray(problem.A), np.asarray(problem.B)
-    steps, J = 25, 1000
-    x = np.array([-200.0, -200.0])
-    # closed loop under the exact MPC, and the error of each method at its visited states
-    rows = {"paper J=1000 warm": [], "paper J=1000 cold": [], "certified (early exit)": []}
-    layers, bounds, xs = [], [], [x]
-    V = None
-    for _ in range(steps):
-        ustar = np.asarray(solve_exact(problem, x[None, :]).u)[0, :m]
-        w = unroll(pnet, x[None, :], depth=J, V0=V)
-        V = w.V
-        rows["paper J=1000 warm"].append(abs(w.u[0, 0] - ustar[0]))
-        c = unroll(pnet, x[None, :], depth=J)
-        rows["paper J=1000 cold"].append(abs(c.u[0, 0] - ustar[0]))
-        r = evaluate_batch(built, x[None, :])
-        rows["certified (early exit)"].append(abs(r.U[0, 0] - ustar[0]))
-        layers.append(int(r.layers[0]))
-        bounds.append(float(r.bound[0]))
-        x = A @ x + B @ ustar
-        xs.append(x)
-    # random states, cold start
-    Xr = np.random.default_rng(3).uniform(-BOX, BOX, (1000, 2))
-    ex = np.asarray(solve_exact(problem, Xr).u)[:, :m]
-    pc = unroll(pnet, Xr, depth=J)
-    rr = evaluate_batch(built, Xr)
-    summary = {"paper_cold_random_err_max": float(np.abs(pc.u[:, :m] - ex).max()),
-               "paper_cold_random_err_median": float(np.median(np.abs(pc.u[:, :m] - ex))),
-               "cert_random_err_max": float(np.abs(rr.U - ex).max()),
-               "cert_random_bound_max": float(rr.bound.max()),
-               "cert_random_layers_mean": float(rr.layers.mean()),
-               "cert_random_layers_max": int(rr.layers.max())}
-    return rows, layers, bounds, summary
+    t, U = best_of(locate, 2)
+    res["locate_us"] = t / X_locate.shape[0] * 1e6
+    res["locate_states"] = int(X_locate.shape[0])
+    ne = min(exact_locate.shape[0], X_locate.shape[0])
+    res["locate_err"] = float(np.nanmax(np.abs(U[:ne] - exact_locate[:ne]))) if k else float("nan")
+    res["unlocated"] = int(np.isnan(U).any(axis=1).sum())
+    return res
 
 
 # --------------------------------------------------------------------------
-# 4. C export timing
+# 5. the C export
 # --------------------------------------------------------------------------
 
 C_DRIVER = r"""
@@ -354,12 +537,13 @@ C_DRIVER = r"""
 #include <time.h>
 #include "lurie_net.h"
 int main(int argc, char **argv) {
-    long n = atol(argv[2]), i, total = 0;
+    long n = atol(argv[2]), i, status[3] = {0, 0, 0}, layers = 0;
+    int passes = atoi(argv[3]);
     double *x = malloc(sizeof(double) * n * LURIE_NET_N), u[LURIE_NET_M], acc = 0, best = 1e30, b;
     FILE *f = fopen(argv[1], "rb");
     if (!f || fread(x, sizeof(double), n * LURIE_NET_N, f) != (size_t)(n * LURIE_NET_N)) return 1;
     fclose(f);
-    for (int rep = 0; rep < 3; rep++) {
+    for (int rep = 0; rep < passes; rep++) {
         struct timespec t0, t1;
         clock_gettime(CLOCK_MONOTONIC, &t0);
         for (i = 0; i < n; i++) { lurie_net_control(x + i * LURIE_NET_N, u); acc += u[0]; }
@@ -367,40 +551,241 @@ int main(int argc, char **argv) {
         double el = (t1.tv_sec - t0.tv_sec) + 1e-9 * (t1.tv_nsec - t0.tv_nsec);
         if (el < best) best = el;
     }
-    for (i = 0; i < 1000 && i < n; i++) total += lurie_net_evaluate(x + i * LURIE_NET_N, u, &b);
-    printf("%.6g %.17g %ld\n", best / n * 1e9, acc, total);
+    for (i = 0; i < n; i++) {
+        int s = lurie_net_evaluate(x + i * LURIE_NET_N, u, &b);
+        if (s >= 0 && s < 3) status[s]++;
+        layers += lurie_net_layers();
+    }
+    printf("%.6g %ld %ld %ld %.6g %.17g\n", best / n * 1e9, status[0], status[1], status[2],
+           (double)layers / n, acc);
     return 0;
 }
 """
 
 
-def c_export_time(built, X):
+def c_export_times(built, X, *, per_state_s, budget_s, pin):
+    """Per-call time of the C export from a C driver: early exit at -O2 and -O3 -march=native, fixed depth."""
     from lurie_cert.export import export_c
 
     cc = shutil.which("gcc") or shutil.which("cc")
     if not cc:
-        return None
-    out = {}
+        return {"error": "no C compiler"}
+    # the scalar export is a few times slower than the SIMD kernel: size the run for ~budget_s
+    k = int(np.clip(budget_s / max(4 * per_state_s, 1e-8), 200, min(20000, X.shape[0])))
+    out = {"states": k}
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         export_c(built, tmp)
         (tmp / "drv.c").write_text(C_DRIVER)
-        X.astype(np.float64).tofile(tmp / "x.bin")
-        for label, extra in (("early exit", []), ("fixed depth", ["-DLURIE_NET_EARLY_EXIT=0"]),
-                             ("early exit, -march=native", ["-march=native"])):
+        X[:k].astype(np.float64).tofile(tmp / "x.bin")
+        out["source_bytes"] = (tmp / "lurie_net.c").stat().st_size
+        fixed_k = max(20, min(k, int(budget_s / max(per_state_s * built.depth / 2, 1e-8))))
+        variants = (("early exit, -O2", ["-O2", "-std=c99"], k, 3),
+                    ("early exit, -O3 -march=native", ["-O3", "-march=native", "-std=c99"], k, 3),
+                    (f"fixed depth {built.depth}, no polish, -O2", ["-O2", "-std=c99", "-DLURIE_NET_EARLY_EXIT=0"],
+                     fixed_k, 1))
+        for label, flags, count, passes in variants:
             exe = tmp / "drv"
-            subprocess.run([cc, "-O2", "-std=c99", *extra, "-I", str(tmp), str(tmp / "lurie_net.c"),
-                            str(tmp / "drv.c"), "-o", str(exe), "-lm"], check=True)
-            r = subprocess.run([str(exe), str(tmp / "x.bin"), str(X.shape[0])], capture_output=True, text=True,
-                               check=True).stdout.split()
-            out[label] = float(r[0])
-        out["bytes_source"] = (tmp / "lurie_net.c").stat().st_size
+            t = time.perf_counter()
+            try:
+                subprocess.run([cc, *flags, "-I", str(tmp), str(tmp / "lurie_net.c"), str(tmp / "drv.c"),
+                                "-o", str(exe), "-lm"], check=True, capture_output=True, timeout=600)
+            except (subprocess.CalledProcessError, subprocess.TimeoutExpired) as exc:
+                out[label] = {"error": f"compile failed: {str(exc)[:200]}"}
+                continue
+            compile_s = time.perf_counter() - t
+            r = subprocess.run(pin.prefix() + [str(exe), str(tmp / "x.bin"), str(count), str(passes)],
+                               capture_output=True, text=True, check=True).stdout.split()
+            out[label] = {"ns": float(r[0]), "certified": int(r[1]), "polished": int(r[2]),
+                          "uncertified": int(r[3]), "layers_mean": float(r[4]), "states": count,
+                          "compile_s": compile_s}
     return out
 
 
 # --------------------------------------------------------------------------
-# figures and report
+# one problem
 # --------------------------------------------------------------------------
+
+def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c_export=True):
+    problem, meta = load_suite_problem(path)
+    name = meta["name"]
+    qp = as_qp(problem)
+    row = {"name": name, "kind": meta["kind"], "source": meta["source"], "n": problem.n, "m": problem.m,
+           "N": problem.N, "nu": qp.nu, "box": (np.asarray(meta["state_box_lo"]).tolist(),
+                                                np.asarray(meta["state_box_hi"]).tolist()),
+           "load_start": loadavg()}
+    d = work / name
+    d.mkdir(parents=True, exist_ok=True)
+    net_path = d / "net.npz"
+    log(f"[{name}] build")
+    b = build(path, meta, net_path, cfg["build_samples"])
+    row["build"] = b
+    if not b["ok"]:
+        row["status"] = "no build"
+        row["load_end"] = loadavg()
+        return row
+    row["status"] = "built"
+    built = load_network(net_path)
+    row["units"] = int(built.net.n_units)
+    row["claim"] = built.claim
+    row["depth"] = int(built.depth)
+    row["polish"] = built.polish.to_json()
+    row["cached_sets"] = 0 if built.cache is None else int(built.cache.n_sets)
+    row["gain_zero"] = not bool(np.any(built.gain))
+    rng = np.random.default_rng(20261216)
+    lo, hi = np.asarray(meta["state_box_lo"]), np.asarray(meta["state_box_hi"])
+    N = cfg["states"]
+    X = rng.uniform(lo, hi, size=(N, problem.n))
+    x_path, u_path = d / "x.npy", d / "u.npy"
+    np.save(x_path, X)
+    np.save(d / "x1.npy", X[:1])
+    fallback = not built.certified  # measured networks: every state certified at run time or solved
+    row["fallback"] = fallback
+
+    log(f"[{name}] exact MPC on {cfg['exact_states']} states")
+    ne = min(cfg["exact_states"], N)
+    ex = solve_exact(qp, X[:ne])
+    feasible = np.asarray(ex.feasible)
+    exact_u = np.asarray(ex.u)[:, : qp.m]
+    row["infeasible"] = int(np.count_nonzero(~feasible))
+
+    log(f"[{name}] kernel in-process on {N} states")
+    t1, tall, res = kernel_times(built, X, repeats=cfg["repeats"], pin=pin)
+    row["kernel_1t_us"] = t1 / N * 1e6
+    row["kernel_all_us"] = tall / N * 1e6
+    row["usable_cores"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    row["layers_mean"] = float(res.layers.mean())
+    row["layers_max"] = int(res.layers.max())
+    row["solves_mean"] = float(res.solves.mean())
+    row["polished"] = float(res.polished.mean())
+    row["uncertified"] = int(np.count_nonzero(res.uncertified(built.tol)))
+    row["outside"] = int(np.count_nonzero(~res.inside))
+    row["backend"] = res.backend
+    err = np.abs(res.U[:ne] - exact_u).max(axis=1)
+    ok = feasible
+    row["err_max"] = float(err[ok].max()) if ok.any() else float("nan")
+    row["bound_max"] = float(res.bound.max())
+    row["unsound"] = int(np.count_nonzero(err[ok] > res.bound[:ne][ok]))
+    pol = res.polished[:ne] & ok
+    rel = err / np.maximum(1.0, np.abs(exact_u).max(axis=1))
+    row["polished_rel_err_max"] = float(rel[pol].max()) if pol.any() else None
+    row["exact_states"] = ne
+
+    log(f"[{name}] whole command on {N} states")
+    tw, wj, wcmd = whole_command(net_path, x_path, u_path, repeats=cfg["repeats"], fallback=fallback, pin=pin)
+    row["whole_s"] = tw
+    row["whole_us"] = tw / N * 1e6
+    row["whole_json"] = wj
+    row["whole_cmd"] = wcmd
+    Uc = np.load(u_path)
+    row["whole_vs_kernel"] = float(np.abs(Uc - res.U).max()) if not fallback else None
+    del Uc
+    log(f"[{name}] start-up")
+    row["startup"] = startup(net_path, d / "x1.npy", d / "u1.npy", repeats=cfg["repeats"], fallback=fallback,
+                             pin=pin)
+
+    ns = min(cfg["solver_states"], N)
+    form = solver_form(qp)
+    log(f"[{name}] DAQP on {ns} states")
+    row["daqp"] = daqp_times(qp, form, X[:ns], exact_u, pin=pin)
+    log(f"[{name}] OSQP on {ns} states")
+    row["osqp"] = osqp_times(qp, form, X[:ns], exact_u, pin=pin)
+
+    if skip_ppopt:
+        row["ppopt"] = {"error": skip_ppopt}
+    elif ppopt_skip_reason(name, qp):
+        row["ppopt"] = {"error": ppopt_skip_reason(name, qp), "skipped": True}
+    else:
+        log(f"[{name}] PPOPT (timeout {cfg['ppopt_timeout']:.0f} s)")
+        k = min(cfg["ppopt_eval"], ne)
+        kl = min(100_000, N)
+        row["ppopt"] = ppopt_run(qp, meta, X[:k], X[:kl], exact_u[:k], exact_u, timeout=cfg["ppopt_timeout"])
+
+    log(f"[{name}] C export")
+    if not c_export:
+        row["c_export"] = {"error": "skipped (--no-c-export)"}
+        row["load_end"] = loadavg()
+        return row
+    try:
+        row["c_export"] = c_export_times(built, X, per_state_s=t1 / N, budget_s=cfg["c_seconds"], pin=pin)
+    except Exception as exc:  # the export is one figure among many: report its failure, do not stop
+        row["c_export"] = {"error": f"{type(exc).__name__}: {str(exc)[:200]}"}
+    row["load_end"] = loadavg()
+    return row
+
+
+# --------------------------------------------------------------------------
+# what a miss is made of
+# --------------------------------------------------------------------------
+
+def target_of(name):
+    return TARGET.get(name, TARGET_DEFAULT)
+
+
+def ratio(r):
+    d = r.get("daqp", {})
+    if "solve_us" not in d or not r.get("whole_us"):
+        return None
+    return d["solve_us"] / r["whole_us"]
+
+
+def explain(r, N):
+    """Why the whole command misses DAQP's C solve time (generated from the measured figures)."""
+    d = r["daqp"]["solve_us"]
+    fixed = r["startup"]["seconds"]
+    fixed_us = fixed / N * 1e6
+    var = max(r["whole_us"] - fixed_us, 0.0)
+    need = target_of(r["name"])
+    lines = [f"needs {need:g}x, has {ratio(r):.2f}x: the whole command takes {r['whole_us']:.3g} µs/state "
+             f"against DAQP's {d:.3g} µs ({r['whole_us'] * need / d:.2f} times the target time)."]
+    lines.append(f"Of the whole command, the fixed start-up ({fixed:.2f} s, see below) is {fixed_us:.3g} µs/state "
+                 f"at {N:.0e} states and the per-state part {var:.3g} µs; the kernel alone takes "
+                 f"{r['kernel_1t_us']:.3g} µs on 1 thread.")
+    p = r["units"]
+    mult = 2 if not r["gain_zero"] else 1
+    layer_madds = mult * p * p
+    chosen = r["build"]["json"].get("chosen", {})
+    first = r["polish"]["first"]
+    form = "K != 0: v K' and sigma(v) ((I-K) D)'" if mult == 2 else "K = 0: sigma(v) D'"
+    lines.append(f"The kernel's work: {r['layers_mean']:.2f} layers on average (max {r['layers_max']}, certified "
+                 f"depth {r['depth']}) of {p} units, each {layer_madds} multiply-adds "
+                 f"({form}), "
+                 f"about {r['layers_mean'] * layer_madds:.3g} multiply-adds per state, plus "
+                 f"{r['solves_mean']:.2f} active-set solves (polish: first at layer {first}, every "
+                 f"{r['polish']['every']}, {r['polish']['steps']} steps; {r['cached_sets']} cached active sets); "
+                 f"{100 * r['polished']:.1f}% polished.")
+    if first > 1:
+        lines.append(f"Build chose to try the polish first at layer {first} (its cost model: "
+                     f"{chosen.get('work', float('nan')):.3g} multiply-adds per state), so every state pays at "
+                     f"least {first} dense layers before its first solve.")
+    if r["kernel_1t_us"] > need and r["kernel_1t_us"] * need > d:
+        lines.append(f"So the kernel itself is slower than needed: {r['kernel_1t_us'] * need / d:.2f} times the "
+                     f"target time, before any start-up cost; DAQP needs {r['daqp']['iterations_mean']:.2f} "
+                     f"active-set iterations per state on {r['nu']} variables.")
+    elif fixed_us > 0.2 * r["whole_us"]:
+        lines.append("So the fixed start-up is what misses: the kernel alone meets the target.")
+    return " ".join(lines)
+
+
+# --------------------------------------------------------------------------
+# figures
+# --------------------------------------------------------------------------
+
+METHODS = (("whole command (1 thread)", "whole_us", "tab:green"),
+           ("kernel, 1 thread", "kernel_1t_us", "yellowgreen"),
+           ("kernel, all cores", "kernel_all_us", "darkseagreen"),
+           ("DAQP C solve (own timer)", ("daqp", "solve_us"), "tab:blue"),
+           ("DAQP Python call", ("daqp", "python_us"), "lightsteelblue"),
+           ("OSQP (own timer, eps 1e-8)", ("osqp", "own_us"), "tab:orange"),
+           ("explicit MPC (PPOPT regions, numpy search)", ("ppopt", "locate_us"), "tab:purple"))
+
+
+def _get(r, key):
+    if isinstance(key, tuple):
+        v = r.get(key[0], {})
+        return v.get(key[1]) if isinstance(v, dict) else None
+    return r.get(key)
+
 
 def fig_speed(path, rows):
     import matplotlib
@@ -408,255 +793,442 @@ def fig_speed(path, rows):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = [r[0] for r in rows]
-    vals = [r[1] for r in rows]
-    fig, ax = plt.subplots(figsize=(8.5, 0.45 * len(rows) + 1.6))
-    colors = ["tab:green" if "network" in n or "CLI" in n or "C export" in n or "ONNX" in n else
-              ("tab:purple" if "explicit" in n.lower() or "PPOPT" in n else "tab:gray") for n in names]
-    y = np.arange(len(rows))
-    ax.barh(y, vals, color=colors)
-    ax.set_yticks(y)
-    ax.set_yticklabels(names, fontsize=8)
+    built = [r for r in rows if r["status"] == "built"]
+    if not built:
+        return False
+    k = len(METHODS)
+    fig, ax = plt.subplots(figsize=(9, 0.42 * k * len(built) + 1.8))
+    h = 0.8 / k
+    for j, (label, key, color) in enumerate(METHODS):
+        ys, vs = [], []
+        for i, r in enumerate(built):
+            v = _get(r, key)
+            if v is not None and np.isfinite(v):
+                ys.append(i + j * h)
+                vs.append(v)
+        ax.barh(ys, vs, height=h * 0.9, color=color, label=label)
+        for y, v in zip(ys, vs):
+            ax.text(v * 1.06, y, f"{v:.3g}", va="center", fontsize=6)
+    ax.set_yticks([i + 0.4 - h / 2 for i in range(len(built))])
+    ax.set_yticklabels([f"{r['name']}\n{r['units']} units" for r in built], fontsize=8)
     ax.invert_yaxis()
     ax.set_xscale("log")
-    ax.set_xlabel("time per state [µs] (log scale)")
-    for yi, v in zip(y, vals):
-        ax.text(v * 1.08, yi, f"{v:.3g}", va="center", fontsize=8)
-    ax.set_xlim(min(vals) / 2, max(vals) * 6)
-    ax.set_title("Seed example, first control move: per-state time (same states, same run)", fontsize=9)
+    ax.set_xlabel("µs per state (log scale; same states, same run; 1 core unless 'all cores')")
+    ax.set_title("First control move: time per state across the suite", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    lo = min(v for r in built for _, key, _ in METHODS if (v := _get(r, key)) is not None and np.isfinite(v))
+    hi = max(v for r in built for _, key, _ in METHODS if (v := _get(r, key)) is not None and np.isfinite(v))
+    ax.set_xlim(lo / 2, hi * 8)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+    return True
 
 
-def fig_seed(path, rows, layers, bounds, tol):
+def fig_ratio(path, rows, N):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.8))
-    k = np.arange(len(layers))
-    for name, style in zip(rows, ("-o", "--s", "-^")):
-        a.semilogy(k, np.maximum(rows[name], 1e-17), style, ms=3, label=name)
-    a.semilogy(k, np.maximum(bounds, 1e-17), ":", color="tab:green", label="certified bound")
-    a.axhline(tol, color="k", lw=0.8, ls="--", label=f"tolerance {tol:g}")
-    a.set_xlabel("closed-loop step (from x0 = [-200, -200], exact MPC applied)")
-    a.set_ylabel("|u0 - u0*|")
-    a.set_title("first-move error along the seed's closed loop", fontsize=9)
-    a.legend(fontsize=7)
-    b.bar(k, layers, color="tab:green", label="certified network: layers used")
-    b.axhline(1000, color="tab:blue", ls="--", label="paper setting: J = 1000")
-    b.set_yscale("log")
-    b.set_xlabel("closed-loop step")
-    b.set_ylabel("layers")
-    b.set_title("layers per step", fontsize=9)
-    b.legend(fontsize=7)
+    built = [r for r in rows if r["status"] == "built" and ratio(r) is not None]
+    if not built:
+        return False
+    fig, ax = plt.subplots(figsize=(7.5, 0.5 * len(built) + 1.6))
+    y = np.arange(len(built))
+    whole = [ratio(r) for r in built]
+    kern = [r["daqp"]["solve_us"] / r["kernel_1t_us"] for r in built]
+    ax.barh(y - 0.18, whole, height=0.34, color="tab:green", label=f"whole command ({N:.0e} states)")
+    ax.barh(y + 0.18, kern, height=0.34, color="yellowgreen", label="kernel, 1 thread")
+    for yi, r in zip(y, built):
+        ax.plot([target_of(r["name"])] * 2, [yi - 0.42, yi + 0.42], color="k", lw=1.5)
+    for yi, v in zip(y, whole):
+        ax.text(v * 1.08, yi - 0.18, f"{v:.2g}x", va="center", fontsize=7)
+    for yi, v in zip(y, kern):
+        ax.text(v * 1.08, yi + 0.18, f"{v:.2g}x", va="center", fontsize=7)
+    ax.set_yticks(y)
+    ax.set_yticklabels([r["name"] for r in built], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.axvline(1, color="gray", lw=0.6, ls=":")
+    ax.set_xlabel("DAQP C solve time / network time per state (> 1: the network is faster); "
+                  "black: issue 14's target", fontsize=8)
+    ax.set_title("Speed-up against DAQP's own solve time, 1 core each", fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
+    vals = whole + kern
+    ax.set_xlim(min(vals + [0.5]) / 2, max(vals + [6]) * 4)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+    return True
 
 
-def fig_layers(path, layers, depth):
+def fig_work(path, rows):
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 3.4))
-    ax.hist(layers, bins=np.arange(0, depth + 2) - 0.5, color="tab:green")
-    ax.axvline(depth, color="k", ls="--", label=f"a priori depth {depth}")
-    ax.axvline(layers.mean(), color="tab:orange", label=f"mean {layers.mean():.1f}")
-    ax.set_xlabel("layers used (certified early exit, tol 1e-6)")
-    ax.set_ylabel("states")
-    ax.set_title("1e6 uniform states in [-200, 200]^2", fontsize=9)
-    ax.legend(fontsize=8)
+    built = [r for r in rows if r["status"] == "built"]
+    if not built:
+        return False
+    fig, ax = plt.subplots(figsize=(7.5, 0.5 * len(built) + 1.6))
+    y = np.arange(len(built))
+    ax.barh(y, [r["depth"] for r in built], color="lightgray", label="certified depth (a priori, worst case)")
+    ax.barh(y, [r["layers_max"] for r in built], height=0.5, color="tab:green", label="layers used, max")
+    ax.plot([r["layers_mean"] for r in built], y, "k|", ms=14, mew=2, label="layers used, mean")
+    for yi, r in zip(y, built):
+        ax.text(r["depth"] * 1.1, yi, f"{r['depth']} / {r['layers_max']} / {r['layers_mean']:.2f}; "
+                f"{100 * r['polished']:.1f}% polished", va="center", fontsize=7)
+    ax.set_yticks(y)
+    ax.set_yticklabels([f"{r['name']} ({r['units']} units)" for r in built], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlim(0.7, max(r["depth"] for r in built) * 60)
+    ax.set_xlabel("layers (log scale)")
+    ax.set_title("Work per state: certified depth against layers used (verified polish, active-set cache)",
+                 fontsize=9)
+    ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
+    return True
 
+
+# --------------------------------------------------------------------------
+# the report
+# --------------------------------------------------------------------------
+
+def _f(v, fmt=".3g", none="-"):
+    if v is None:
+        return none
+    if isinstance(v, float) and not np.isfinite(v):
+        return none
+    return format(v, fmt)
+
+
+def _ppopt_cell(p):
+    if "error" not in p:
+        return f"{p['locate_us']:.3g} µs"
+    if p.get("timeout"):
+        return "timeout"
+    if p.get("skipped") or p["error"].startswith("skipped"):
+        return "not run"
+    if "not installed" in p["error"]:
+        return "not installed"
+    return "failed"
+
+
+def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdline):
+    N = cfg["states"]
+    L = []
+    L.append("# Benchmarks: the certified network across the suite, against DAQP, OSQP and explicit MPC\n")
+    L.append(f"Generated by `{cmdline}` (do not edit by hand); "
+             f"started {started['time']}, took {(finished['t'] - started['t']) / 60:.1f} min. "
+             "The SDP cost of certificates is in [bench_sdp.md](bench_sdp.md).\n")
+    L.append("## Machine\n")
+    L.append(f"- CPU: {mach['cpu']}; {mach['logical_cores']} logical cores, {mach['usable_cores']} usable by this "
+             f"process. **Shared machine**: load average (1, 5, 15 min) {started['load']} at the start and "
+             f"{finished['load']} at the end; per problem in the detail table. Times are minima over repeats, "
+             f"but a loaded machine slows every method in the same run alike only on average.")
+    L.append(f"- Python {mach['python']}, numpy {mach['numpy']}, BLAS {mach['blas']}; C compiler: {mach['cc']}; "
+             + ", ".join(f"{k} {v or 'not installed'}" for k, v in mach["versions"].items()) + ".")
+    ks = mach["kernel"]
+    L.append(f"- lurie-cert C kernel: {'compiled (' + str(ks.get('path')) + ')' if ks.get('available') else 'unavailable: ' + str(ks.get('reason'))}.")
+    L.append("- BLAS threads limited to 1 (threadpoolctl in this process; OPENBLAS_NUM_THREADS = OMP_NUM_THREADS "
+             "= MKL_NUM_THREADS = 1 in every subprocess). "
+             + (f"Single-core measurements pinned to CPU {args.pin} (`taskset -c {args.pin}`, "
+                f"`sched_setaffinity`)." if args.pin is not None else
+                "Not pinned to a CPU (`--pin CPU` does it; on a shared machine a pinned process "
+                "cannot move away from a busy core)."))
+    L.append("")
+    L.append("## What each figure includes\n")
+    L.append(f"- **whole command**: `lurie-cert evaluate NET.npz --states X.npy --output U.npy --threads 1 --json` "
+             f"on {N:.0e} states, wall clock of the subprocess, best of {max(1, cfg['repeats'])}: Python start-up, "
+             "imports (numpy and the package), loading the network file and re-verifying its certificate in "
+             "numpy (LMI at the stored rate, depth bound, cache laws re-derived), reading X.npy, the kernel on 1 "
+             "thread, writing U.npy and the JSON line. State-constrained (\"measured\") networks add "
+             "`--fallback exact`, so that every state has a certified answer.")
+    L.append("- **kernel**: `lurie_cert.fasteval.evaluate_batch(built, X, threads=1)` in-process on the same states "
+             "(and `threads=None`: all usable cores), the network already loaded; early exit, verified polish "
+             "and the active-set cache as in the file.")
+    L.append("- **start-up**: the whole command on 1 state (best of 3).")
+    L.append(f"- **DAQP C solve**: DAQP's own timer `info[\"solve_time\"]`, averaged over the first "
+             f"{cfg['solver_states']:.0e} of the same states, cold: `daqp.solve(2H, 2Fx, A, bupper, blower, sense)`, "
+             "a new workspace per state. Input-bounded problems in the simple-bound form (A empty: the bounds "
+             "are DAQP's simple bounds on the variables); state-constrained ones with the input bounds as simple "
+             "bounds and the state rows as two-sided general rows. `solve_time` excludes DAQP's setup "
+             "(`setup_time`, the factorisation of H, reported apart): a C deployment factorises once. "
+             "**DAQP Python call**: the wall clock of the `daqp.solve` loop per state (setup, solve, the "
+             "call's overhead).")
+    L.append(f"- **OSQP**: one `setup`, then `update(q=...)` (and `l`, `u` where the bounds depend on the state) "
+             f"and `solve()` per state, warm started from the previous state, eps_abs = eps_rel = {OSQP_EPS:g}, "
+             "no polishing (it printed per call and did not improve the error here), its own timers "
+             "(`solve_time + update_time + polish_time`); same subset as DAQP.")
+    L.append("- **explicit MPC**: PPOPT (`solve_mpqp`, graph algorithm) over the state box, in a subprocess with "
+             f"a timeout of {cfg['ppopt_timeout']:.0f} s; online, the sequential search over its regions "
+             "vectorised in numpy over a batch of states (per state), and PPOPT's own `evaluate` (per call).")
+    L.append(f"- **error**: max |u0 - u0*|_inf against the exact MPC (`lurie_cert.exact.solve_exact`, active set "
+             f"verified) on the first {cfg['exact_states']:.0e} states; **unsound**: states whose reported bound "
+             "is below their actual error (must be 0).")
+    L.append("")
+
+    built = [r for r in rows if r["status"] == "built"]
+    L.append(f"## Speed per state ({N:.0e} states per problem; solvers on the first {cfg['solver_states']:.0e})\n")
+    L.append("| problem | kind | whole command | kernel, 1 thread | kernel, all cores | DAQP C solve | "
+             "DAQP Python call | OSQP | explicit MPC | DAQP C / whole command | target |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        if r["status"] != "built":
+            L.append(f"| {r['name']} | {r['kind']} | does not build yet | | | | | | | | |")
+            continue
+        d, o, p = r["daqp"], r["osqp"], r["ppopt"]
+        q = ratio(r)
+        tgt = target_of(r["name"]) if r["kind"] == "input-bounded" else None
+        met = "" if tgt is None or q is None else (" (met)" if q >= tgt else " (**missed**)")
+        L.append(f"| {r['name']} | {r['kind']} | {r['whole_us']:.3g} µs | {r['kernel_1t_us']:.3g} µs | "
+                 f"{r['kernel_all_us']:.3g} µs ({r['usable_cores']}) | {_f(d.get('solve_us'))} µs | "
+                 f"{_f(d.get('python_us'))} µs | {_f(o.get('own_us'))} µs | {_ppopt_cell(p)} | "
+                 f"**{_f(q, '.2f')}x** | "
+                 f"{'>= ' + format(tgt, 'g') + 'x' + met if tgt else '-'} |")
+    L.append("")
+    if any(r["status"] != "built" for r in rows):
+        L.append("Problems that do not build yet (the reason `lurie-cert build` gave; they are benchmarked "
+                 "as soon as the build succeeds):\n")
+        for r in rows:
+            if r["status"] != "built":
+                reason = r["build"]["reason"]
+                L.append(f"- `{r['name']}` ({r['kind']}): exit {r['build']['code']}: {reason[:400]}"
+                         f"{'...' if len(reason) > 400 else ''}")
+        L.append("")
+    for name, ok in figs.items():
+        if ok:
+            L.append(f"![{name}](figures/{name}.png)\n")
+
+    L.append("## The network's work and soundness\n")
+    L.append("| problem | units | claim | certified depth | layers mean / max | solves per state | polished | "
+             "cached sets | uncertified | max error | max bound | unsound | polished rel. error max | "
+             "build (offline) |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in built:
+        L.append(f"| {r['name']} | {r['units']} | {r['claim']} | {r['depth']} | {r['layers_mean']:.2f} / "
+                 f"{r['layers_max']} | {r['solves_mean']:.2f} | {100 * r['polished']:.2f}% | {r['cached_sets']} | "
+                 f"{r['uncertified']} of {N:.0e} | {r['err_max']:.2g} | {r['bound_max']:.2g} | "
+                 f"**{r['unsound']}** of {r['exact_states']:.0e} | {_f(r['polished_rel_err_max'], '.2g')} | "
+                 f"{r['build']['seconds']:.0f} s |")
+    L.append("")
+    L.append("*layers, solves, polished, uncertified*: on all the states, from the in-process kernel (the whole "
+             "command's JSON gives the same layers and polished fraction, listed in the detail table). "
+             "*polished rel. error*: |u0 - u0*|_inf / max(1, |u0*|_inf) over the polished states of the exact "
+             "subset (issue 14: at most 1e-9). *build*: wall clock of `lurie-cert build` "
+             + ("with `--samples " + str(cfg["build_samples"]) + "`" if cfg["build_samples"] else
+                "with its default 2000 samples") + ".\n")
+
+    misses = [r for r in built if r["kind"] == "input-bounded" and ratio(r) is not None
+              and ratio(r) < target_of(r["name"])]
+    L.append("## Targets (issue 14)\n")
+    L.append(f"On {N:.0e} states the whole command should be faster per state than DAQP's C solve on every "
+             "input-bounded problem, and at least 5x faster on the seed.\n")
+    ib = [r for r in built if r["kind"] == "input-bounded"]
+    if not ib:
+        L.append("No input-bounded problem was run.\n")
+    elif not misses:
+        L.append("Met on every input-bounded problem run here.\n")
+    for r in misses:
+        L.append(f"- **{r['name']}** misses: {explain(r, N)}")
+    if misses:
+        L.append("")
+    if N < 1_000_000:
+        L.append(f"(This run used {N:.0e} states, not the issue's 1e6: the fixed start-up weighs "
+                 f"{1_000_000 / N:.0f} times more per state here.)\n")
+
+    L.append("## Start-up\n")
+    L.append("The whole command on one state (target: at most 0.3 s). *phases* are timed inside one Python process "
+             "that runs the same steps as the command: importing numpy, the CLI and the evaluate path, "
+             "`load_network` (reading the file, re-deriving the network and re-verifying its certificate), and "
+             "evaluating and writing one state. *bare Python*: `python -c pass`.\n")
+    L.append("| problem | whole command, 1 state | bare Python | numpy | CLI + commands | evaluate path | "
+             "load_network (re-verify) | evaluate + write 1 state | heavy modules imported |")
+    L.append("|---|---|---|---|---|---|---|---|---|")
+    for r in built:
+        s = r["startup"]
+        ph = s["phases"] or {}
+        if "error" in ph:
+            L.append(f"| {r['name']} | {s['seconds']:.3f} s | {s['python_bare']:.3f} s | phases failed: "
+                     f"{ph['error']} | | | | | |")
+            continue
+        L.append(f"| {r['name']} | **{s['seconds']:.3f} s** | {s['python_bare']:.3f} s | {ph['numpy']:.3f} s | "
+                 f"{ph['cli']:.3f} s | {ph['evaluate_path']:.3f} s | {ph['load_network']:.3f} s | "
+                 f"{ph['evaluate_one']:.3f} s | {', '.join(s['heavy_imports']) or 'none'} |")
+    L.append("")
+
+    L.append("## Explicit MPC (PPOPT)\n")
+    L.append("| problem | outcome | offline | regions | storage | per state, numpy search | PPOPT `evaluate` | "
+             "error (search / evaluate) | network: kernel, 1 thread |")
+    L.append("|---|---|---|---|---|---|---|---|---|")
+    for r in built:
+        p = r["ppopt"]
+        if "error" in p:
+            L.append(f"| {r['name']} | {p['error']} | | | | | | | {r['kernel_1t_us']:.3g} µs |")
+            continue
+        L.append(f"| {r['name']} | solved ({p['algorithm']}) | {p['offline_s']:.1f} s | {p['regions']} | "
+                 f"{p['bytes'] / 1024:.0f} KiB | {p['locate_us']:.3g} µs ({p['locate_states']:.0e} states; "
+                 f"{p['unlocated']} in no region) | {p['evaluate_us']:.3g} µs ({p['evaluate_states']} states) | "
+                 f"{p['locate_err']:.2g} / {p['evaluate_err']:.2g} | {r['kernel_1t_us']:.3g} µs |")
+    L.append("")
+    L.append("PPOPT's LPs and QPs run in gurobipy (its default; pip's gurobipy carries a size-limited licence). "
+             "Its `evaluate` is a Python loop over the regions; the numpy search is the same sequential "
+             "search, vectorised over the batch, and is the fairer online figure for Python.\n")
+
+    L.append("## C export (one call per state)\n")
+    L.append("`lurie-cert export NET.npz --format c` (`lurie_cert.export.export_c`), called once per state "
+             "from a C driver over the first states of the same set, min of 3 passes (fixed depth: 1 pass). "
+             "The status counts come from `lurie_net_evaluate` on the same states.\n")
+    L.append("| problem | states | early exit, -O2 | early exit, -O3 -march=native | fixed depth, no polish, -O2 | "
+             "certified / polished / uncertified | source |")
+    L.append("|---|---|---|---|---|---|---|")
+    for r in built:
+        c = r["c_export"]
+        if "error" in c:
+            L.append(f"| {r['name']} | {c['error']} | | | | | |")
+            continue
+        keys = [k for k in c if isinstance(c[k], dict)]
+
+        def cell(k):
+            v = c.get(k, {})
+            return v.get("error", "?") if "ns" not in v else f"{v['ns'] / 1000:.3g} µs"
+
+        e = c.get(keys[0], {})
+        counts = (f"{e['certified']} / {e['polished']} / {e['uncertified']}" if "ns" in e else "-")
+        L.append(f"| {r['name']} | {c['states']} | {cell(keys[0])} | {cell(keys[1])} | {cell(keys[2])} "
+                 f"({c[keys[2]].get('states', '?')} states) | {counts} | {c['source_bytes'] / 1024:.0f} KiB |")
+    L.append("")
+    L.append("One state per call is scalar code; the batch kernel runs several states side by side in SIMD "
+             "lanes, which is most of the gap between the two.\n")
+
+    L.append("## Detail\n")
+    L.append("| problem | load avg at start / end | DAQP: setup, iterations, not optimal, error | OSQP: iterations, "
+             "not solved, error | whole command JSON: layers mean / max, polished, uncertified, fallback | "
+             "build chose |")
+    L.append("|---|---|---|---|---|---|")
+    for r in built:
+        d, o, w = r["daqp"], r["osqp"], r["whole_json"]
+        ch = r["build"]["json"].get("chosen", {})
+        dc = ("; ".join([f"{_f(d.get('setup_us'))} µs", f"{_f(d.get('iterations_mean'), '.2f')}",
+                         f"{d.get('not_optimal')}", f"{_f(d.get('err'), '.2g')}", d.get("form", "")])
+              if "error" not in d else d["error"])
+        oc = ("; ".join([f"{_f(o.get('iterations_mean'), '.1f')}", f"{o.get('not_solved')}",
+                         f"{_f(o.get('err'), '.2g')}"]) if "error" not in o else o["error"])
+        L.append(f"| {r['name']} | {r['load_start']} / {r['load_end']} | {dc} | {oc} | "
+                 f"{w.get('layers_mean', float('nan')):.2f} / {w.get('layers_max')}, "
+                 f"{100 * w.get('polished', float('nan')):.2f}%, {w.get('uncertified')}, "
+                 f"{w.get('fallback_exact')} | {r['build']['json'].get('scaling')} scaling, gain "
+                 f"{ch.get('gain')}, {ch.get('schedule')} |")
+    L.append("")
+    L.append("Commands run (per problem, in a temporary directory):\n")
+    for r in built[:1]:
+        L.append(f"    {r['build']['command']}\n    {r['whole_cmd']}\n")
+    L.append("The states: uniform in the problem's `[meta]` box (`examples/suite/*.toml`), seed 20261216, the "
+             "same array for every method (solvers and the exact check take its first rows).\n")
+    (out_dir / "benchmarks.md").write_text("\n".join(L) + "\n")
+
+
+# --------------------------------------------------------------------------
+# main
+# --------------------------------------------------------------------------
 
 def main(argv=None):
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--quick", action="store_true", help="fewer states (for a smoke run)")
-    ap.add_argument("--no-ppopt", action="store_true")
+    ap = argparse.ArgumentParser(description="Benchmark the suite's networks against DAQP, OSQP and PPOPT.")
+    ap.add_argument("--quick", action="store_true",
+                    help=f"small sizes and the problems {', '.join(QUICK_PROBLEMS)} (a smoke run)")
+    ap.add_argument("--problems", help="comma-separated suite names (default: all; with --quick: a few)")
+    ap.add_argument("--states-count", type=int, help="states per problem (default 1e6; --quick 2e4)")
+    ap.add_argument("--solver-states", type=int, help="states for DAQP and OSQP (default 2e4)")
+    ap.add_argument("--exact-states", type=int, help="states for the exact check (default 1e4)")
+    ap.add_argument("--repeats", type=int, help="repeats of each timing (default 3; --quick 1)")
+    ap.add_argument("--ppopt-timeout", type=float, help="seconds per PPOPT run (default 600)")
+    ap.add_argument("--no-ppopt", action="store_true", help="skip explicit MPC")
+    ap.add_argument("--ppopt-all", action="store_true",
+                    help="run PPOPT even where a smaller problem of the same system timed out")
+    ap.add_argument("--no-c-export", action="store_true", help="skip the C export timing")
+    ap.add_argument("--pin", type=int, metavar="CPU", help="pin single-core measurements to this CPU")
+    ap.add_argument("--out", type=Path, default=ROOT / "reports",
+                    help="directory for benchmarks.md and figures/ (default: reports/)")
     args = ap.parse_args(argv)
-    FIG.mkdir(parents=True, exist_ok=True)
-    n_big = 100_000 if args.quick else 1_000_000
-    n_sub = 300 if args.quick else 2000
-    mach = machine()
-    problem = load_problem(PAPER)
-    qp = as_qp(problem)
-    m = problem.m
+
+    cfg = dict(QUICK if args.quick else FULL)
+    for key, val in (("states", args.states_count), ("solver_states", args.solver_states),
+                     ("exact_states", args.exact_states), ("repeats", args.repeats),
+                     ("ppopt_timeout", args.ppopt_timeout)):
+        if val is not None:
+            cfg[key] = val
+    paths = {p.stem: p for p in suite_paths()}
+    if args.problems:
+        names = [s.strip() for s in args.problems.split(",") if s.strip()]
+    else:
+        names = list(QUICK_PROBLEMS) if args.quick else sorted(paths)
+    unknown = [s for s in names if s not in paths]
+    if unknown:
+        ap.error(f"unknown problem(s) {', '.join(unknown)}; the suite has {', '.join(sorted(paths))}")
+    out_dir = args.out
+    (out_dir / "figures").mkdir(parents=True, exist_ok=True)
+
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # threadpoolctl comes with scikit-learn and scipy's test deps; BLAS env vars still apply
+        threadpool_limits = None
+    pin = Pinning(args.pin)
+    started = {"t": time.perf_counter(), "load": loadavg(), "time": time.strftime("%Y-%m-%d %H:%M %Z")}
+    mach = machine_info()
     work = Path(tempfile.mkdtemp(prefix="lurie-bench-"))
-    built, how = get_network(problem, work / "net.npz")
-    X = np.random.default_rng(2024).uniform(-BOX, BOX, (n_big, 2))
-    np.save(work / "x.npy", X)
-    Xs = X[:n_sub]
-    exact_s = np.asarray(solve_exact(problem, Xs).u)[:, :m]
-    ks = kernel_status()
-    evaluate_batch(built, X[:1000])  # compile/load the kernel outside the timings
 
-    t64, r64 = best_of(lambda: evaluate_batch(built, X))
-    t32, r32 = best_of(lambda: evaluate_batch(built, X, dtype=np.float32))
-    t_np, r_np = best_of(lambda: evaluate_batch(built, X[:20000], backend="numpy"), repeats=2)
-    t_fix, _ = best_of(lambda: evaluate_batch(built, X, early_exit=False))
-    cli_s, cli_data, cli_cmd = cli_time(work / "net.npz", work / "x.npy", work / "u.npy")
-    ov = import_overhead()
-    ort_us, U_ort = onnx_time(built, X[:100_000])
-    sol = solver_times(qp, Xs, exact_s, m)
-    err64 = float(np.abs(r64.U[:n_sub] - exact_s).max())
-    err32 = float(np.abs(r32.U[:n_sub] - exact_s).max())
-    daqp = sol["DAQP"]["us"]
-    cexp = c_export_time(built, X[:200_000])
-    rows_seed, layers_seed, bounds_seed, seed_sum = seed_setting(problem, built, m)
-    net_bytes = sum(np.asarray(a).nbytes for k, a in built.to_arrays().items()
-                    if k in ("D", "Zx", "z0", "lo0", "hi0", "Wf", "Yf", "K"))
-    emp = {"error": "skipped (--no-ppopt)"} if args.no_ppopt else explicit_mpc(qp, X[:100_000],
-                                                                                 np.asarray(solve_exact(problem, X[:100_000]).u)[:, :m],
-                                                                                 m, net_bytes)
+    def log(msg):
+        print(f"{time.strftime('%H:%M:%S')} {msg} (load {loadavg()[0]})", file=sys.stderr, flush=True)
 
-    speed = [("certified network, C kernel, float64", t64 / n_big * 1e6),
-             ("certified network, C kernel, float32", t32 / n_big * 1e6),
-             ("certified network, fixed depth (no early exit)", t_fix / n_big * 1e6),
-             (f"whole CLI command ({n_big:.0e} states)", cli_s / n_big * 1e6),
-             ("certified network, numpy path", t_np / 20000 * 1e6)]
-    if ort_us is not None:
-        speed.append(("ONNX Runtime, fixed depth, float64", ort_us))
-    if cexp:
-        speed.append(("C export, one call (-O2), early exit", cexp["early exit"] / 1000))
-    for k, v in sol.items():
-        speed.append((f"{k} from Python", v["us"]))
-    if "error" not in emp:
-        speed.append(("explicit MPC (PPOPT evaluate)", emp["ppopt_eval_us"]))
-        speed.append(("explicit MPC, numpy point location", emp["numpy_locate_us"]))
-    fig_speed(FIG / "bench_eval.png", speed)
-    fig_seed(FIG / "bench_seed.png", rows_seed, layers_seed, bounds_seed, TOL)
-    fig_layers(FIG / "bench_layers.png", r64.layers, built.depth)
+    timed_out = []  # (name, n, nu, rows) of problems whose PPOPT run timed out
 
-    L = []
-    L.append("# Benchmarks: deploying the certified network\n")
-    L.append("Generated by `reports/benchmarks.py` (do not edit by hand). SDP time and memory against the "
-             "number of units: see [bench_sdp.md](bench_sdp.md).\n")
-    L.append("## Machine\n")
-    L.append(f"- CPU: {mach['cpu']}; {mach['logical_cores']} logical cores, {mach['usable_cores']} usable by "
-             f"this process (measured: two busy processes each run at half speed here, so one core of "
-             f"throughput; the kernel uses a thread per core anyway)")
-    L.append(f"- Python {mach['python']}, numpy {mach['numpy']}, BLAS {mach['blas']}; C compiler: {mach['cc']}")
-    L.append(f"- C kernel: {'compiled, ' + str(ks['path']) if ks['available'] else 'unavailable: ' + str(ks['reason'])}")
-    L.append("- The machine is shared and its speed varies by up to 2x from run to run; every time below is "
-             "the minimum of 2-3 repeats, and all methods ran in the same run on the same states.\n")
-    L.append("## Network\n")
-    L.append(f"- Seed example (`examples/paper.toml`), merged formulation, {built.net.n_units} units, "
-             f"{built.net.scaling} scaling; built by {how}.")
-    L.append(f"- Rate {built.rate:.6g}, tolerance {built.tol:g} on |u0 - u0*|, state box [-200, 200]^2, "
-             f"a priori depth {built.depth}, a priori error bound {built.error_bound:.3g}.\n")
-    L.append(f"## 1. Batched evaluation against QP solvers ({n_big:.0e} uniform states; solvers on the first "
-             f"{n_sub})\n")
-    L.append("| method | µs / state | vs DAQP | max error vs exact MPC (first {0} states) |".format(n_sub))
-    L.append("|---|---|---|---|")
+    def ppopt_skip(name, qp):
+        if args.ppopt_all:
+            return None
+        for other, n, nu, nrows in timed_out:
+            if qp.n >= n and qp.nu >= nu and qp.network_rows.size >= nrows:
+                return (f"not run: PPOPT timed out on {other}, which has no more states, decision "
+                        f"variables or constraint rows ({n}, {nu}, {nrows} against {qp.n}, {qp.nu}, "
+                        f"{qp.network_rows.size}); --ppopt-all runs it anyway")
+        return None
 
-    def row(name, us, err):
-        L.append(f"| {name} | {us:.3g} | {daqp / us:.1f}x | {err} |")
-
-    row("certified network, C kernel, float64, early exit", t64 / n_big * 1e6, f"{err64:.2g} (bound max {r64.bound.max():.2g})")
-    row("certified network, C kernel, float32, early exit", t32 / n_big * 1e6,
-        f"{err32:.2g} (honest bound max {r32.bound.max():.2g})")
-    row("certified network, C kernel, fixed depth", t_fix / n_big * 1e6, "<= a priori bound")
-    row(f"**whole CLI command**, {n_big:.0e} states", cli_s / n_big * 1e6,
-        f"bound max {cli_data['bound_max']:.2g}")
-    row("certified network, numpy path (20 000 states)", t_np / 20000 * 1e6, "same iterates")
-    if ort_us is not None:
-        row("ONNX Runtime, fixed depth, float64 (1e5 states)", ort_us,
-            f"{np.abs(U_ort - evaluate_batch(built, X[:100_000], early_exit=False).U).max():.2g} vs evaluate")
-    for k, v in sol.items():
-        row(f"{k}, from Python", v["us"], f"{v['err']:.2g}")
-    L.append("")
-    L.append(f"Whole CLI command, timed end to end (process start to exit, {n_big:.0e} states from .npy, "
-             f"controls to .npy):\n\n    {cli_cmd}\n\n"
-             f"took {cli_s:.2f} s = {cli_s / n_big * 1e6:.3g} µs/state, "
-             f"**{daqp / (cli_s / n_big * 1e6):.1f}x faster per state than DAQP** (target >= 10x). Layers used: "
-             f"mean {cli_data['layers_mean']:.2f}, max {cli_data['layers_max']} of {cli_data['apriori_depth']}.")
-    L.append(f"Of that, the fixed costs are Python + package imports {ov['package_and_commands']:.2f} s and "
-             f"{ov['multipliers_cvxpy']:.2f} s for `lurie_cert.multipliers` (the numpy re-verification of the "
-             f"certificate when the file is loaded; CVXPY is not imported on this path); the kernel itself "
-             f"is {t64:.2f} s.\n")
-    L.append("DAQP: `daqp.solve(2H, 2Fx, G, S_u x + w, -1e30, sense)` per state (cold). OSQP: one setup, "
-             "then `update(q, u)` + `solve()` per state, eps 1e-9, polished. Clarabel: a new solver per state "
-             "(its Python API has no parameter update), default tolerances. The exact MPC is "
-             "`lurie_cert.exact.solve_exact` (active set verified).\n")
-    L.append("![speed](figures/bench_eval.png)\n")
-    L.append("![layers](figures/bench_layers.png)\n")
-    L.append("## 2. Explicit MPC (PPOPT) as the other route\n")
-    if "error" in emp:
-        L.append(f"PPOPT could not be used: {emp['error']}.\n")
-    else:
-        L.append("| | explicit MPC (PPOPT, {0}) | certified network |".format(emp["algorithm"]))
-        L.append("|---|---|---|")
-        L.append(f"| offline time | {emp['offline_s']:.1f} s (mpQP over [-200, 200]^2) | SDP certificate + depth bound (see bench_sdp.md) |")
-        L.append(f"| size | {emp['regions']} regions, {emp['bytes']} bytes (H-rep + affine law, float64) | "
-                 f"{net_bytes} bytes of weights |")
-        L.append(f"| per-state evaluation | {emp['ppopt_eval_us']:.3g} µs (PPOPT `evaluate`, {emp['k']} states); "
-                 f"{emp['numpy_locate_us']:.3g} µs (vectorised numpy sequential search, 1e5 states) | "
-                 f"{t64 / n_big * 1e6:.3g} µs (C kernel) |")
-        L.append(f"| error vs exact MPC | {emp['err']:.2g} (PPOPT), {emp['numpy_locate_err']:.2g} (numpy; "
-                 f"{emp['numpy_unlocated']} states in no region) | <= {built.tol:g}, certified per state |")
-        L.append("")
-        L.append("Explicit MPC is exact, but its offline cost and storage grow with the number of regions "
-                 "(combinatorial in the constraints); the network's size is fixed by the QP dimensions.\n")
-    L.append("## 3. Depth and error against the seed's setting\n")
-    L.append("The paper's setting: its own network (lem:imp_NN, 20 ReLUs, rows scaled by 0.1), K = 0, "
-             "J = 1000 layers from y = 0 (cold) or warm-started across the 25 closed-loop steps from "
-             "x0 = [-200, -200]. Ours: the certified network above with certified early exit (cold start "
-             "every step). Errors are against the exact MPC at the states visited by the exact closed loop.\n")
-    L.append("| | paper J=1000 warm | paper J=1000 cold | certified network |")
-    L.append("|---|---|---|---|")
-    rs = rows_seed
-    L.append(f"| max error along the closed loop | {max(rs['paper J=1000 warm']):.2g} | "
-             f"{max(rs['paper J=1000 cold']):.2g} | {max(rs['certified (early exit)']):.2g} (bound max "
-             f"{max(bounds_seed):.2g}) |")
-    L.append(f"| error at x0 = [-200, -200] | {rs['paper J=1000 warm'][0]:.2g} | {rs['paper J=1000 cold'][0]:.2g} | "
-             f"{rs['certified (early exit)'][0]:.2g} |")
-    L.append(f"| layers per step | 1000 | 1000 | mean {np.mean(layers_seed):.1f}, max {max(layers_seed)} "
-             f"(a priori {built.depth}) |")
-    L.append(f"| 1000 random states, cold: max error | - | {seed_sum['paper_cold_random_err_max']:.2g} "
-             f"(median {seed_sum['paper_cold_random_err_median']:.2g}) | {seed_sum['cert_random_err_max']:.2g} "
-             f"(bound max {seed_sum['cert_random_bound_max']:.2g}; layers mean "
-             f"{seed_sum['cert_random_layers_mean']:.1f}, max {seed_sum['cert_random_layers_max']}) |")
-    L.append("| certificate | none can exist (D has eigenvalue 1) | none can exist | circle, rate {0:.4g} |\n".format(built.rate))
-    L.append("![seed](figures/bench_seed.png)\n")
-    L.append("## 4. C export\n")
-    if cexp:
-        L.append(f"`lurie-cert export NET.npz --format c --out DIR`, compiled with `gcc -O2 -std=c99`, called "
-                 f"once per state from a C driver over 2e5 states (min of 3 passes):\n")
-        L.append(f"- early exit (default): **{cexp['early exit']:.0f} ns per call** "
-                 f"({cexp['early exit'] / 1000:.3g} µs)")
-        L.append(f"- fixed depth {built.depth} (`-DLURIE_NET_EARLY_EXIT=0`, constant time): "
-                 f"{cexp['fixed depth']:.0f} ns per call")
-        L.append(f"- early exit, `-O2 -march=native`: {cexp['early exit, -march=native']:.0f} ns per call "
-                 f"(one state per call is scalar code; the batched kernel gets its speed from running 8 "
-                 f"states per SIMD vector)")
-        L.append(f"- lurie_net.c is {cexp['bytes_source']} bytes of source (weights as %.17g literals).\n")
-    else:
-        L.append("No C compiler: not measured.\n")
-    L.append("## Choices\n")
-    L.append("- Fast path: a C kernel (`lurie_cert/_kernel.c`) compiled on first use with the system compiler "
-             "(`-O3 -march=native`, GCC vector extensions) into `~/.cache/lurie-cert`, called through ctypes "
-             "over chunks of 65 536 states on a thread pool; numpy fallback without a compiler. Eight states "
-             "(float64; sixteen in float32) run side by side in SIMD lanes, a lane is refilled as soon as its "
-             "state exits, and the P-norm of the a posteriori bound is computed only when the cheap bound "
-             "lambda_min(P) ||dv||^2 cannot rule the exit out. The layers and exit rule are those of "
-             "the plain numpy reference in tests/test_fasteval.py (tests check equal layers and outputs to 1e-12).")
-    L.append("- float32: the layers run in float32 with the reference's exit test; the reported bound is "
-             "recomputed in float64 from the float32 iterate w as c/(1-rate) ||T(w) - w||_P, which holds for "
-             "any w, so it includes all float32 rounding. On this example float32 cannot reach 1e-6 "
-             f"(honest bound max {r32.bound.max():.2g}); the CLI also reports max |u32 - u64| on a sample.")
-    L.append("- ONNX: fixed depth (a batch graph has no per-row exit), Max/Min for the per-unit clip.")
-    (OUT / "benchmarks.md").write_text("\n".join(L) + "\n")
-    summary = {"speed_us": dict(speed), "daqp_us": daqp, "cli_s": cli_s, "overhead": ov, "c_export_ns": cexp,
-               "ppopt": emp, "seed": seed_sum, "network": how}
-    (work / "summary.json").write_text(json.dumps(summary, indent=1, default=float))
-    print(json.dumps(summary, indent=1, default=float))
+    rows = []
+    with contextlib.ExitStack() as stack:
+        if threadpool_limits is not None:
+            stack.enter_context(threadpool_limits(1))
+        for name in names:
+            r = bench_problem(paths[name], cfg, work, pin=pin,
+                              skip_ppopt="skipped (--no-ppopt)" if args.no_ppopt else None,
+                              ppopt_skip_reason=ppopt_skip, log=log, c_export=not args.no_c_export)
+            if r.get("ppopt", {}).get("timeout"):
+                qp = as_qp(load_suite_problem(paths[name])[0])
+                timed_out.append((name, qp.n, qp.nu, qp.network_rows.size))
+            rows.append(r)
+            (work / "summary.json").write_text(json.dumps(rows, indent=1, default=str))
+    finished = {"t": time.perf_counter(), "load": loadavg()}
+    N = cfg["states"]
+    figs = {"bench_speed": fig_speed(out_dir / "figures" / "bench_speed.png", rows),
+            "bench_ratio": fig_ratio(out_dir / "figures" / "bench_ratio.png", rows, N),
+            "bench_work": fig_work(out_dir / "figures" / "bench_work.png", rows)}
+    given = list(argv if argv is not None else sys.argv[1:])
+    shown = ["reports/benchmarks.py"]
+    skip = False
+    for a in given:  # the output directory is where this run wrote, not how to rerun it
+        if skip:
+            skip = False
+            continue
+        if a == "--out":
+            skip = True
+            continue
+        if not a.startswith("--out="):
+            shown.append(a)
+    write_report(out_dir, rows, mach, cfg, args, started, finished, figs, " ".join(shown))
+    print(f"wrote {out_dir / 'benchmarks.md'}; raw figures in {work / 'summary.json'}", file=sys.stderr)
     return 0
 
 

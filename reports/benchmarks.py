@@ -211,6 +211,21 @@ def build(path, meta, net_path, samples):
 # 2. the network: whole command, kernel, start-up
 # --------------------------------------------------------------------------
 
+class CommandFailed(RuntimeError):
+    """The evaluate command crashed or refused: recorded in the report, not fatal to the run."""
+
+
+def _describe(code):
+    if code < 0:
+        import signal
+
+        try:
+            return f"killed by signal {-code} ({signal.Signals(-code).name})"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exit {code}"
+
+
 def whole_command(net_path, x_path, u_path, *, repeats, fallback, pin):
     cmd = lurie_cmd() + ["evaluate", str(net_path), "--states", str(x_path), "--output", str(u_path),
                          "--threads", "1", "--json"]
@@ -222,7 +237,8 @@ def whole_command(net_path, x_path, u_path, *, repeats, fallback, pin):
         proc = subprocess.run(pin.prefix() + cmd, capture_output=True, text=True, env=sub_env())
         el = time.perf_counter() - t
         if proc.returncode not in (0, 1):
-            raise RuntimeError(f"evaluate failed ({proc.returncode}): {proc.stderr.strip()}")
+            last = (proc.stderr.strip().splitlines() or [""])[-1][:200]
+            raise CommandFailed(f"{_describe(proc.returncode)}{': ' + last if last else ''}")
         best = min(best, el)
         data = json.loads(proc.stdout)
     shown = ["lurie-cert"] + cmd[len(lurie_cmd()):]
@@ -254,9 +270,25 @@ print(json.dumps({"numpy": t1 - t0, "cli": t2 - t1, "evaluate_path": t3 - t2, "l
 """
 
 
-def startup(net_path, x1_path, u1_path, *, repeats, fallback, pin):
-    """The whole command on 1 state (best of repeats), and where its time goes."""
-    t, data, _ = whole_command(net_path, x1_path, u1_path, repeats=repeats, fallback=fallback, pin=pin)
+def startup(net_path, x1_path, u1_path, *, repeats, fallback, pin, X):
+    """The whole command on 1 state (best of repeats), and where its time goes.
+
+    If one state crashes the command (a bug to report, not to hide), the
+    crash is recorded and the start-up is measured on the smallest batch
+    that runs, labelled so.
+    """
+    crash, states = None, 1
+    for k in (1, 2, 4, 8, 16):
+        np.save(x1_path, X[:k])
+        try:
+            t, data, _ = whole_command(net_path, x1_path, u1_path, repeats=repeats, fallback=fallback, pin=pin)
+            states = k
+            break
+        except CommandFailed as exc:
+            crash = crash or {"states": k, "error": str(exc)}
+            crash["largest_failing"] = k
+    else:
+        return {"error": crash["error"], "crash": crash}
     bare, _ = best_of(lambda: subprocess.run(pin.prefix() + [sys.executable, "-c", "pass"], env=sub_env()),
                       repeats)
     phases = None
@@ -281,8 +313,8 @@ def startup(net_path, x1_path, u1_path, *, repeats, fallback, pin):
             name = line.rsplit("|", 1)[1].strip()
             top.add(name.split(".")[0])
     heavy = sorted(top & {"scipy", "cvxpy", "clarabel", "scs", "control", "matplotlib", "numba"})
-    return {"seconds": t, "python_bare": bare, "phases": phases, "heavy_imports": heavy,
-            "json": data}
+    return {"seconds": t, "states": states, "python_bare": bare, "phases": phases, "heavy_imports": heavy,
+            "json": data, "crash": crash}
 
 
 def kernel_times(built, X, *, repeats, pin):
@@ -638,7 +670,6 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     X = rng.uniform(lo, hi, size=(N, problem.n))
     x_path, u_path = d / "x.npy", d / "u.npy"
     np.save(x_path, X)
-    np.save(d / "x1.npy", X[:1])
     fallback = not built.certified  # measured networks: every state certified at run time or solved
     row["fallback"] = fallback
 
@@ -672,17 +703,22 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     row["exact_states"] = ne
 
     log(f"[{name}] whole command on {N} states")
-    tw, wj, wcmd = whole_command(net_path, x_path, u_path, repeats=cfg["repeats"], fallback=fallback, pin=pin)
-    row["whole_s"] = tw
-    row["whole_us"] = tw / N * 1e6
-    row["whole_json"] = wj
-    row["whole_cmd"] = wcmd
-    Uc = np.load(u_path)
-    row["whole_vs_kernel"] = float(np.abs(Uc - res.U).max()) if not fallback else None
-    del Uc
+    try:
+        tw, wj, wcmd = whole_command(net_path, x_path, u_path, repeats=cfg["repeats"], fallback=fallback, pin=pin)
+        row["whole_s"] = tw
+        row["whole_us"] = tw / N * 1e6
+        row["whole_json"] = wj
+        row["whole_cmd"] = wcmd
+        Uc = np.load(u_path)
+        row["whole_vs_kernel"] = float(np.abs(Uc - res.U).max()) if not fallback else None
+        del Uc
+    except CommandFailed as exc:
+        row["whole_us"] = None
+        row["whole_error"] = str(exc)
+        row["whole_json"] = {}
     log(f"[{name}] start-up")
     row["startup"] = startup(net_path, d / "x1.npy", d / "u1.npy", repeats=cfg["repeats"], fallback=fallback,
-                             pin=pin)
+                             pin=pin, X=X)
 
     ns = min(cfg["solver_states"], N)
     form = solver_form(qp)
@@ -730,40 +766,44 @@ def ratio(r):
 
 
 def explain(r, N):
-    """Why the whole command misses DAQP's C solve time (generated from the measured figures)."""
+    """Why the network misses DAQP's C solve time (generated from the measured figures)."""
     d = r["daqp"]["solve_us"]
-    fixed = r["startup"]["seconds"]
-    fixed_us = fixed / N * 1e6
-    var = max(r["whole_us"] - fixed_us, 0.0)
     need = target_of(r["name"])
-    lines = [f"needs {need:g}x, has {ratio(r):.2f}x: the whole command takes {r['whole_us']:.3g} µs/state "
-             f"against DAQP's {d:.3g} µs ({r['whole_us'] * need / d:.2f} times the target time)."]
-    lines.append(f"Of the whole command, the fixed start-up ({fixed:.2f} s, see below) is {fixed_us:.3g} µs/state "
-                 f"at {N:.0e} states and the per-state part {var:.3g} µs; the kernel alone takes "
-                 f"{r['kernel_1t_us']:.3g} µs on 1 thread.")
+    lines = []
+    if r.get("whole_us") is None:
+        lines.append(f"the whole command failed on {N:.0e} states ({r.get('whole_error')}).")
+    else:
+        lines.append(f"needs {need:g}x, has {ratio(r):.2f}x: the whole command takes {r['whole_us']:.3g} µs/state "
+                     f"against DAQP's {d:.3g} µs, {r['whole_us'] * need / d:.2f} times the time it may take.")
+        st = r["startup"]
+        if "seconds" in st:
+            fixed_us = st["seconds"] / N * 1e6
+            var = max(r["whole_us"] - fixed_us, 0.0)
+            lines.append(f"Its fixed start-up ({st['seconds']:.2f} s, see Start-up) is {fixed_us:.3g} µs/state at "
+                         f"{N:.0e} states, the rest {var:.3g} µs/state; the kernel alone takes "
+                         f"{r['kernel_1t_us']:.3g} µs/state on 1 thread.")
     p = r["units"]
-    mult = 2 if not r["gain_zero"] else 1
+    mult = 1 if r["gain_zero"] else 2
     layer_madds = mult * p * p
-    chosen = r["build"]["json"].get("chosen", {})
     first = r["polish"]["first"]
     form = "K != 0: v K' and sigma(v) ((I-K) D)'" if mult == 2 else "K = 0: sigma(v) D'"
-    lines.append(f"The kernel's work: {r['layers_mean']:.2f} layers on average (max {r['layers_max']}, certified "
-                 f"depth {r['depth']}) of {p} units, each {layer_madds} multiply-adds "
-                 f"({form}), "
-                 f"about {r['layers_mean'] * layer_madds:.3g} multiply-adds per state, plus "
-                 f"{r['solves_mean']:.2f} active-set solves (polish: first at layer {first}, every "
-                 f"{r['polish']['every']}, {r['polish']['steps']} steps; {r['cached_sets']} cached active sets); "
+    lines.append(f"The kernel's work: {r['layers_mean']:.2f} layers per state on average (max {r['layers_max']}, "
+                 f"certified depth {r['depth']}) of {p} units at {layer_madds} multiply-adds each ({form}), "
+                 f"{r['layers_mean'] * layer_madds:.3g} multiply-adds per state, plus {r['solves_mean']:.2f} "
+                 f"active-set solves (polish first at layer {first}, then every {r['polish']['every']}, "
+                 f"{r['polish']['steps']} active-set steps; {r['cached_sets']} cached active sets); "
                  f"{100 * r['polished']:.1f}% polished.")
     if first > 1:
-        lines.append(f"Build chose to try the polish first at layer {first} (its cost model: "
-                     f"{chosen.get('work', float('nan')):.3g} multiply-adds per state), so every state pays at "
-                     f"least {first} dense layers before its first solve.")
-    if r["kernel_1t_us"] > need and r["kernel_1t_us"] * need > d:
-        lines.append(f"So the kernel itself is slower than needed: {r['kernel_1t_us'] * need / d:.2f} times the "
-                     f"target time, before any start-up cost; DAQP needs {r['daqp']['iterations_mean']:.2f} "
-                     f"active-set iterations per state on {r['nu']} variables.")
-    elif fixed_us > 0.2 * r["whole_us"]:
-        lines.append("So the fixed start-up is what misses: the kernel alone meets the target.")
+        chosen = r["build"]["json"].get("chosen", {})
+        lines.append(f"Build chose the schedule that first polishes at layer {first} as the least work in its cost "
+                     f"model ({chosen.get('work', float('nan')):.3g} multiply-adds per state on its samples), so "
+                     f"every state pays {first} dense layers before its first solve.")
+    if r["kernel_1t_us"] * need > d:
+        lines.append(f"So the kernel itself misses, before any start-up cost: it takes "
+                     f"{r['kernel_1t_us'] * need / d:.2f} times the time it may; DAQP needs "
+                     f"{r['daqp']['iterations_mean']:.2f} active-set iterations per state on {r['nu']} variables.")
+    else:
+        lines.append("The kernel alone meets the target: what misses is the command's fixed start-up.")
     return " ".join(lines)
 
 
@@ -797,7 +837,7 @@ def fig_speed(path, rows):
     if not built:
         return False
     k = len(METHODS)
-    fig, ax = plt.subplots(figsize=(9, 0.42 * k * len(built) + 1.8))
+    fig, ax = plt.subplots(figsize=(9, 0.36 * k * len(built) + 2.4))
     h = 0.8 / k
     for j, (label, key, color) in enumerate(METHODS):
         ys, vs = [], []
@@ -814,8 +854,8 @@ def fig_speed(path, rows):
     ax.invert_yaxis()
     ax.set_xscale("log")
     ax.set_xlabel("µs per state (log scale; same states, same run; 1 core unless 'all cores')")
-    ax.set_title("First control move: time per state across the suite", fontsize=9)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title("First control move: time per state across the suite", fontsize=9, pad=48)
+    ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=3, frameon=False)
     lo = min(v for r in built for _, key, _ in METHODS if (v := _get(r, key)) is not None and np.isfinite(v))
     hi = max(v for r in built for _, key, _ in METHODS if (v := _get(r, key)) is not None and np.isfinite(v))
     ax.set_xlim(lo / 2, hi * 8)
@@ -831,19 +871,22 @@ def fig_ratio(path, rows, N):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    built = [r for r in rows if r["status"] == "built" and ratio(r) is not None]
+    built = [r for r in rows if r["status"] == "built" and "solve_us" in r.get("daqp", {})]
     if not built:
         return False
-    fig, ax = plt.subplots(figsize=(7.5, 0.5 * len(built) + 1.6))
+    fig, ax = plt.subplots(figsize=(7.5, 0.5 * len(built) + 2.0))
     y = np.arange(len(built))
-    whole = [ratio(r) for r in built]
+    whole = [ratio(r) or np.nan for r in built]
     kern = [r["daqp"]["solve_us"] / r["kernel_1t_us"] for r in built]
     ax.barh(y - 0.18, whole, height=0.34, color="tab:green", label=f"whole command ({N:.0e} states)")
     ax.barh(y + 0.18, kern, height=0.34, color="yellowgreen", label="kernel, 1 thread")
     for yi, r in zip(y, built):
         ax.plot([target_of(r["name"])] * 2, [yi - 0.42, yi + 0.42], color="k", lw=1.5)
     for yi, v in zip(y, whole):
-        ax.text(v * 1.08, yi - 0.18, f"{v:.2g}x", va="center", fontsize=7)
+        if np.isfinite(v):
+            ax.text(v * 1.08, yi - 0.18, f"{v:.2g}x", va="center", fontsize=7)
+        else:
+            ax.text(0.6, yi - 0.18, "whole command failed", va="center", fontsize=7, color="red")
     for yi, v in zip(y, kern):
         ax.text(v * 1.08, yi + 0.18, f"{v:.2g}x", va="center", fontsize=7)
     ax.set_yticks(y)
@@ -853,9 +896,9 @@ def fig_ratio(path, rows, N):
     ax.axvline(1, color="gray", lw=0.6, ls=":")
     ax.set_xlabel("DAQP C solve time / network time per state (> 1: the network is faster); "
                   "black: issue 14's target", fontsize=8)
-    ax.set_title("Speed-up against DAQP's own solve time, 1 core each", fontsize=9)
-    ax.legend(fontsize=7, loc="lower right")
-    vals = whole + kern
+    ax.set_title("Speed-up against DAQP's own solve time, 1 core each", fontsize=9, pad=24)
+    ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2, frameon=False)
+    vals = [v for v in whole + kern if np.isfinite(v)]
     ax.set_xlim(min(vals + [0.5]) / 2, max(vals + [6]) * 4)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
@@ -872,13 +915,13 @@ def fig_work(path, rows):
     built = [r for r in rows if r["status"] == "built"]
     if not built:
         return False
-    fig, ax = plt.subplots(figsize=(7.5, 0.5 * len(built) + 1.6))
+    fig, ax = plt.subplots(figsize=(7.5, 0.5 * len(built) + 2.0))
     y = np.arange(len(built))
     ax.barh(y, [r["depth"] for r in built], color="lightgray", label="certified depth (a priori, worst case)")
     ax.barh(y, [r["layers_max"] for r in built], height=0.5, color="tab:green", label="layers used, max")
     ax.plot([r["layers_mean"] for r in built], y, "k|", ms=14, mew=2, label="layers used, mean")
     for yi, r in zip(y, built):
-        ax.text(r["depth"] * 1.1, yi, f"{r['depth']} / {r['layers_max']} / {r['layers_mean']:.2f}; "
+        ax.text(r["depth"] * 1.1, yi, f"depth {r['depth']}, max {r['layers_max']}, mean {r['layers_mean']:.2f}; "
                 f"{100 * r['polished']:.1f}% polished", va="center", fontsize=7)
     ax.set_yticks(y)
     ax.set_yticklabels([f"{r['name']} ({r['units']} units)" for r in built], fontsize=8)
@@ -887,8 +930,8 @@ def fig_work(path, rows):
     ax.set_xlim(0.7, max(r["depth"] for r in built) * 60)
     ax.set_xlabel("layers (log scale)")
     ax.set_title("Work per state: certified depth against layers used (verified polish, active-set cache)",
-                 fontsize=9)
-    ax.legend(fontsize=7, loc="lower right")
+                 fontsize=9, pad=24)
+    ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=3, frameon=False)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
@@ -917,6 +960,45 @@ def _ppopt_cell(p):
     if "not installed" in p["error"]:
         return "not installed"
     return "failed"
+
+
+def failures(rows):
+    """Everything that went wrong in the run, one line each."""
+    out = []
+    for r in rows:
+        if r["status"] != "built":
+            continue
+        name = r["name"]
+        if r.get("whole_us") is None:
+            out.append(f"`{name}`: the whole command failed on {r.get('whole_error')}")
+        st = r["startup"]
+        if st.get("crash"):
+            c = st["crash"]
+            out.append(f"`{name}`: `lurie-cert evaluate NET.npz` on {c['states']} state(s) ("
+                       f"and every batch up to {c['largest_failing']}): {c['error']}; larger batches run")
+        if r["unsound"]:
+            out.append(f"`{name}`: **{r['unsound']} states with a reported bound below their actual error**")
+        if r["polished_rel_err_max"] is not None and r["polished_rel_err_max"] > 1e-9:
+            out.append(f"`{name}`: a polished state is off by {r['polished_rel_err_max']:.2g} relative (> 1e-9)")
+        if r["infeasible"]:
+            out.append(f"`{name}`: {r['infeasible']} sampled states are infeasible for the exact MPC")
+        for solver, key in (("daqp", "not_optimal"), ("osqp", "not_solved")):
+            v = r.get(solver, {})
+            if "error" in v:
+                out.append(f"`{name}`: {solver.upper()}: {v['error']}")
+            elif v.get(key):
+                out.append(f"`{name}`: {solver.upper()} did not report optimal on {v[key]} states")
+        c = r.get("c_export", {})
+        if "error" in c and not c["error"].startswith("skipped"):
+            out.append(f"`{name}`: C export: {c['error']}")
+        for k, v in c.items():
+            if isinstance(v, dict) and "error" in v:
+                out.append(f"`{name}`: C export, {k}: {v['error']}")
+        p = r.get("ppopt", {})
+        if "error" in p and not (p.get("timeout") or p.get("skipped") or p["error"].startswith("skipped")
+                                 or "not installed" in p["error"]):
+            out.append(f"`{name}`: PPOPT: {p['error']}")
+    return out
 
 
 def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdline):
@@ -976,7 +1058,7 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     built = [r for r in rows if r["status"] == "built"]
     L.append(f"## Speed per state ({N:.0e} states per problem; solvers on the first {cfg['solver_states']:.0e})\n")
     L.append("| problem | kind | whole command | kernel, 1 thread | kernel, all cores | DAQP C solve | "
-             "DAQP Python call | OSQP | explicit MPC | DAQP C / whole command | target |")
+             "DAQP Python call | OSQP, eps 1e-8 | explicit MPC | DAQP C / whole command | target |")
     L.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         if r["status"] != "built":
@@ -986,9 +1068,11 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
         q = ratio(r)
         tgt = target_of(r["name"]) if r["kind"] == "input-bounded" else None
         met = "" if tgt is None or q is None else (" (met)" if q >= tgt else " (**missed**)")
-        L.append(f"| {r['name']} | {r['kind']} | {r['whole_us']:.3g} µs | {r['kernel_1t_us']:.3g} µs | "
+        whole = (f"{r['whole_us']:.3g} µs" if r.get("whole_us") is not None
+                 else f"failed: {r.get('whole_error', '?')[:60]}")
+        L.append(f"| {r['name']} | {r['kind']} | {whole} | {r['kernel_1t_us']:.3g} µs | "
                  f"{r['kernel_all_us']:.3g} µs ({r['usable_cores']}) | {_f(d.get('solve_us'))} µs | "
-                 f"{_f(d.get('python_us'))} µs | {_f(o.get('own_us'))} µs | {_ppopt_cell(p)} | "
+                 f"{_f(d.get('python_us'))} µs | {_f(o.get('own_us'))} µs (error {_f(o.get('err'), '.1g')}) | {_ppopt_cell(p)} | "
                  f"**{_f(q, '.2f')}x** | "
                  f"{'>= ' + format(tgt, 'g') + 'x' + met if tgt else '-'} |")
     L.append("")
@@ -1052,12 +1136,17 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append("|---|---|---|---|---|---|---|---|---|")
     for r in built:
         s = r["startup"]
+        if "error" in s:
+            L.append(f"| {r['name']} | failed on every batch up to 16 states: {s['error']} | | | | | | | |")
+            continue
         ph = s["phases"] or {}
+        what = f"**{s['seconds']:.3f} s**" + ("" if s["states"] == 1 else
+                                              f" ({s['states']} states: 1 state {s['crash']['error']})")
         if "error" in ph:
-            L.append(f"| {r['name']} | {s['seconds']:.3f} s | {s['python_bare']:.3f} s | phases failed: "
+            L.append(f"| {r['name']} | {what} | {s['python_bare']:.3f} s | phases failed: "
                      f"{ph['error']} | | | | | |")
             continue
-        L.append(f"| {r['name']} | **{s['seconds']:.3f} s** | {s['python_bare']:.3f} s | {ph['numpy']:.3f} s | "
+        L.append(f"| {r['name']} | {what} | {s['python_bare']:.3f} s | {ph['numpy']:.3f} s | "
                  f"{ph['cli']:.3f} s | {ph['evaluate_path']:.3f} s | {ph['load_network']:.3f} s | "
                  f"{ph['evaluate_one']:.3f} s | {', '.join(s['heavy_imports']) or 'none'} |")
     L.append("")
@@ -1106,6 +1195,15 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append("One state per call is scalar code; the batch kernel runs several states side by side in SIMD "
              "lanes, which is most of the gap between the two.\n")
 
+    fails = failures(rows)
+    L.append("## Failures met in this run\n")
+    if fails:
+        L.append("Each is a finding to fix (in lurie-cert or in this script), never hidden by the figures above:\n")
+        L.extend(f"- {f}" for f in fails)
+    else:
+        L.append("None: every command ran, every solver reported optimal, every bound held.")
+    L.append("")
+
     L.append("## Detail\n")
     L.append("| problem | load avg at start / end | DAQP: setup, iterations, not optimal, error | OSQP: iterations, "
              "not solved, error | whole command JSON: layers mean / max, polished, uncertified, fallback | "
@@ -1126,7 +1224,7 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
                  f"{ch.get('gain')}, {ch.get('schedule')} |")
     L.append("")
     L.append("Commands run (per problem, in a temporary directory):\n")
-    for r in built[:1]:
+    for r in [r for r in built if r.get("whole_cmd")][:1]:
         L.append(f"    {r['build']['command']}\n    {r['whole_cmd']}\n")
     L.append("The states: uniform in the problem's `[meta]` box (`examples/suite/*.toml`), seed 20261216, the "
              "same array for every method (solvers and the exact check take its first rows).\n")

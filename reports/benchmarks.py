@@ -51,6 +51,7 @@ import contextlib
 import json
 import os
 import platform
+import resource
 import shutil
 import subprocess
 import sys
@@ -231,16 +232,21 @@ def whole_command(net_path, x_path, u_path, *, repeats, fallback, pin):
                          "--threads", "1", "--json"]
     if fallback:
         cmd += ["--fallback", "exact"]
-    best, data = np.inf, None
+    best, data, cpu = np.inf, None, np.inf
     for _ in range(max(1, repeats)):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
         proc = subprocess.run(pin.prefix() + cmd, capture_output=True, text=True, env=sub_env())
         el = time.perf_counter() - t
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
         if proc.returncode not in (0, 1):
             last = (proc.stderr.strip().splitlines() or [""])[-1][:200]
             raise CommandFailed(f"{_describe(proc.returncode)}{': ' + last if last else ''}")
         best = min(best, el)
+        # CPU time (user + sys) of the child: what the command cost the machine, whatever else ran
+        cpu = min(cpu, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime))
         data = json.loads(proc.stdout)
+    data["_cpu_s"] = cpu
     shown = ["lurie-cert"] + cmd[len(lurie_cmd()):]
     return best, data, " ".join(pin.prefix() + shown)
 
@@ -382,7 +388,7 @@ def solver_form(qp):
             "simple_only": k == 0}
 
 
-def daqp_times(qp, form, X, exact_u, *, pin):
+def daqp_times(qp, form, X, exact_u, *, pin, repeats=1):
     """DAQP, cold: a new ``daqp.solve`` per state; its own solve/setup timers and the Python call."""
     try:
         import daqp
@@ -405,26 +411,32 @@ def daqp_times(qp, form, X, exact_u, *, pin):
     setup_t = np.empty(X.shape[0])
     flags = np.empty(X.shape[0], dtype=int)
     iters = np.empty(X.shape[0], dtype=int)
+    best_solve, best_setup, best_wall = np.inf, np.inf, np.inf
+    medians = []
     with pin:
-        t = time.perf_counter()
-        for i in range(X.shape[0]):
-            xs, _, flag, info = daqp.solve(H2, Fx2[i], A, bu[i], bl[i], sense)
-            U[i] = xs[:m]
-            solve_t[i] = info["solve_time"]
-            setup_t[i] = info["setup_time"]
-            flags[i] = flag
-            iters[i] = info["iterations"]
-        wall = time.perf_counter() - t
+        for _ in range(max(1, repeats)):  # passes over the same states; each solve cold
+            t = time.perf_counter()
+            for i in range(X.shape[0]):
+                xs, _, flag, info = daqp.solve(H2, Fx2[i], A, bu[i], bl[i], sense)
+                U[i] = xs[:m]
+                solve_t[i] = info["solve_time"]
+                setup_t[i] = info["setup_time"]
+                flags[i] = flag
+                iters[i] = info["iterations"]
+            best_wall = min(best_wall, time.perf_counter() - t)
+            best_solve = min(best_solve, solve_t.mean())
+            best_setup = min(best_setup, setup_t.mean())
+            medians.append(np.median(solve_t))
     ne = min(exact_u.shape[0], X.shape[0])
-    return {"states": int(X.shape[0]), "solve_us": float(solve_t.mean() * 1e6),
-            "solve_us_median": float(np.median(solve_t) * 1e6),
-            "setup_us": float(setup_t.mean() * 1e6), "python_us": float(wall / X.shape[0] * 1e6),
+    return {"states": int(X.shape[0]), "passes": max(1, repeats), "solve_us": float(best_solve * 1e6),
+            "solve_us_median": float(min(medians) * 1e6),
+            "setup_us": float(best_setup * 1e6), "python_us": float(best_wall / X.shape[0] * 1e6),
             "iterations_mean": float(iters.mean()), "not_optimal": int(np.count_nonzero(flags != 1)),
             "err": float(np.abs(U[:ne] - exact_u[:ne]).max()), "form": "simple bounds only (A empty)"
             if k == 0 else f"simple bounds on the {qp.nu} inputs + {k} two-sided general rows"}
 
 
-def osqp_times(qp, form, X, exact_u, *, pin):
+def osqp_times(qp, form, X, exact_u, *, pin, repeats=1):
     """OSQP: one setup, then update + solve per state, warm started, eps 1e-8; its own timers."""
     try:
         import osqp
@@ -445,22 +457,26 @@ def osqp_times(qp, form, X, exact_u, *, pin):
     own = np.empty(X.shape[0])
     status = np.empty(X.shape[0], dtype=int)
     iters = np.empty(X.shape[0], dtype=int)
+    best_own, best_wall = np.inf, np.inf
     with pin:
-        t = time.perf_counter()
-        for i in range(X.shape[0]):
-            if state_dependent:
-                solver.update(q=Fx2[i], l=L[i], u=Uu[i])
-            else:
-                solver.update(q=Fx2[i])
-            r = solver.solve()
-            U[i] = r.x[:m]
-            info = r.info
-            own[i] = info.solve_time + info.update_time + info.polish_time
-            status[i] = info.status_val
-            iters[i] = info.iter
-        wall = time.perf_counter() - t
+        for _ in range(max(1, repeats)):  # passes over the same states, warm start carried along
+            t = time.perf_counter()
+            for i in range(X.shape[0]):
+                if state_dependent:
+                    solver.update(q=Fx2[i], l=L[i], u=Uu[i])
+                else:
+                    solver.update(q=Fx2[i])
+                r = solver.solve()
+                U[i] = r.x[:m]
+                info = r.info
+                own[i] = info.solve_time + info.update_time + info.polish_time
+                status[i] = info.status_val
+                iters[i] = info.iter
+            best_wall = min(best_wall, time.perf_counter() - t)
+            best_own = min(best_own, own.mean())
     ne = min(exact_u.shape[0], X.shape[0])
-    return {"states": int(X.shape[0]), "own_us": float(own.mean() * 1e6), "python_us": float(wall / X.shape[0] * 1e6),
+    return {"states": int(X.shape[0]), "passes": max(1, repeats), "own_us": float(best_own * 1e6),
+            "python_us": float(best_wall / X.shape[0] * 1e6),
             "iterations_mean": float(iters.mean()), "not_solved": int(np.count_nonzero(status != 1)),
             "err": float(np.abs(U[:ne] - exact_u[:ne]).max())}
 
@@ -639,12 +655,13 @@ def c_export_times(built, X, *, per_state_s, budget_s, pin):
 # --------------------------------------------------------------------------
 
 def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c_export=True):
+    """Everything for one suite problem; the peers run even where the network does not build yet."""
     problem, meta = load_suite_problem(path)
     name = meta["name"]
     qp = as_qp(problem)
     row = {"name": name, "kind": meta["kind"], "source": meta["source"], "n": problem.n, "m": problem.m,
-           "N": problem.N, "nu": qp.nu, "box": (np.asarray(meta["state_box_lo"]).tolist(),
-                                                np.asarray(meta["state_box_hi"]).tolist()),
+           "N": problem.N, "nu": qp.nu, "rows": int(qp.network_rows.size),
+           "box": (np.asarray(meta["state_box_lo"]).tolist(), np.asarray(meta["state_box_hi"]).tolist()),
            "load_start": loadavg()}
     d = work / name
     d.mkdir(parents=True, exist_ok=True)
@@ -652,11 +669,57 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     log(f"[{name}] build")
     b = build(path, meta, net_path, cfg["build_samples"])
     row["build"] = b
-    if not b["ok"]:
-        row["status"] = "no build"
-        row["load_end"] = loadavg()
-        return row
-    row["status"] = "built"
+    row["status"] = "built" if b["ok"] else "no build"
+    N = cfg["states"]
+    ns = min(cfg["solver_states"], N)
+    ne = min(cfg["exact_states"], N)
+    kl = min(100_000, N)  # states for the explicit-MPC point location
+    # the first rows of one uniform draw: the same states for every method (a smaller draw with the
+    # same seed gives the same first rows, so problems that do not build need not draw all N)
+    lo, hi = np.asarray(meta["state_box_lo"]), np.asarray(meta["state_box_hi"])
+    X = np.random.default_rng(20261216).uniform(lo, hi, size=(N if b["ok"] else max(ns, ne, kl), problem.n))
+
+    log(f"[{name}] exact MPC on {ne} states")
+    ex = solve_exact(qp, X[:ne])
+    feasible = np.asarray(ex.feasible)
+    exact_u = np.asarray(ex.u)[:, : qp.m]
+    row["infeasible"] = int(np.count_nonzero(~feasible))
+    row["exact_states"] = ne
+
+    if b["ok"]:
+        _bench_network(row, net_path, X, exact_u, feasible, cfg, d, pin=pin, log=log)
+
+    form = solver_form(qp)
+    log(f"[{name}] DAQP on {ns} states")
+    row["daqp"] = daqp_times(qp, form, X[:ns], exact_u, pin=pin, repeats=cfg["repeats"])
+    log(f"[{name}] OSQP on {ns} states")
+    row["osqp"] = osqp_times(qp, form, X[:ns], exact_u, pin=pin, repeats=cfg["repeats"])
+
+    reason = skip_ppopt or ppopt_skip_reason(name, qp)
+    if reason:
+        row["ppopt"] = {"error": reason, "skipped": True}
+    else:
+        log(f"[{name}] PPOPT (timeout {cfg['ppopt_timeout']:.0f} s)")
+        k = min(cfg["ppopt_eval"], ne)
+        row["ppopt"] = ppopt_run(qp, meta, X[:k], X[:kl], exact_u[:k], exact_u, timeout=cfg["ppopt_timeout"])
+
+    if b["ok"]:
+        if not c_export:
+            row["c_export"] = {"error": "skipped (--no-c-export)"}
+        else:
+            log(f"[{name}] C export")
+            try:
+                row["c_export"] = c_export_times(load_network(net_path), X, per_state_s=row["kernel_1t_us"] * 1e-6,
+                                                 budget_s=cfg["c_seconds"], pin=pin)
+            except Exception as exc:  # one figure among many: report its failure, do not stop the run
+                row["c_export"] = {"error": f"{type(exc).__name__}: {str(exc)[:200]}"}
+    row["load_end"] = loadavg()
+    return row
+
+
+def _bench_network(row, net_path, X, exact_u, feasible, cfg, d, *, pin, log):
+    """The network's figures: kernel, whole command, start-up, soundness against the exact MPC."""
+    name, N, ne = row["name"], X.shape[0], exact_u.shape[0]
     built = load_network(net_path)
     row["units"] = int(built.net.n_units)
     row["claim"] = built.claim
@@ -664,21 +727,10 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     row["polish"] = built.polish.to_json()
     row["cached_sets"] = 0 if built.cache is None else int(built.cache.n_sets)
     row["gain_zero"] = not bool(np.any(built.gain))
-    rng = np.random.default_rng(20261216)
-    lo, hi = np.asarray(meta["state_box_lo"]), np.asarray(meta["state_box_hi"])
-    N = cfg["states"]
-    X = rng.uniform(lo, hi, size=(N, problem.n))
     x_path, u_path = d / "x.npy", d / "u.npy"
     np.save(x_path, X)
-    fallback = not built.certified  # measured networks: every state certified at run time or solved
+    fallback = not built.certified  # measured networks: every state certified at run time, or solved
     row["fallback"] = fallback
-
-    log(f"[{name}] exact MPC on {cfg['exact_states']} states")
-    ne = min(cfg["exact_states"], N)
-    ex = solve_exact(qp, X[:ne])
-    feasible = np.asarray(ex.feasible)
-    exact_u = np.asarray(ex.u)[:, : qp.m]
-    row["infeasible"] = int(np.count_nonzero(~feasible))
 
     log(f"[{name}] kernel in-process on {N} states")
     t1, tall, res = kernel_times(built, X, repeats=cfg["repeats"], pin=pin)
@@ -700,7 +752,8 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     pol = res.polished[:ne] & ok
     rel = err / np.maximum(1.0, np.abs(exact_u).max(axis=1))
     row["polished_rel_err_max"] = float(rel[pol].max()) if pol.any() else None
-    row["exact_states"] = ne
+    U_kernel = res.U
+    del res
 
     log(f"[{name}] whole command on {N} states")
     try:
@@ -710,7 +763,7 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
         row["whole_json"] = wj
         row["whole_cmd"] = wcmd
         Uc = np.load(u_path)
-        row["whole_vs_kernel"] = float(np.abs(Uc - res.U).max()) if not fallback else None
+        row["whole_vs_kernel"] = float(np.abs(Uc - U_kernel).max()) if not fallback else None
         del Uc
     except CommandFailed as exc:
         row["whole_us"] = None
@@ -719,35 +772,6 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     log(f"[{name}] start-up")
     row["startup"] = startup(net_path, d / "x1.npy", d / "u1.npy", repeats=cfg["repeats"], fallback=fallback,
                              pin=pin, X=X)
-
-    ns = min(cfg["solver_states"], N)
-    form = solver_form(qp)
-    log(f"[{name}] DAQP on {ns} states")
-    row["daqp"] = daqp_times(qp, form, X[:ns], exact_u, pin=pin)
-    log(f"[{name}] OSQP on {ns} states")
-    row["osqp"] = osqp_times(qp, form, X[:ns], exact_u, pin=pin)
-
-    if skip_ppopt:
-        row["ppopt"] = {"error": skip_ppopt}
-    elif ppopt_skip_reason(name, qp):
-        row["ppopt"] = {"error": ppopt_skip_reason(name, qp), "skipped": True}
-    else:
-        log(f"[{name}] PPOPT (timeout {cfg['ppopt_timeout']:.0f} s)")
-        k = min(cfg["ppopt_eval"], ne)
-        kl = min(100_000, N)
-        row["ppopt"] = ppopt_run(qp, meta, X[:k], X[:kl], exact_u[:k], exact_u, timeout=cfg["ppopt_timeout"])
-
-    log(f"[{name}] C export")
-    if not c_export:
-        row["c_export"] = {"error": "skipped (--no-c-export)"}
-        row["load_end"] = loadavg()
-        return row
-    try:
-        row["c_export"] = c_export_times(built, X, per_state_s=t1 / N, budget_s=cfg["c_seconds"], pin=pin)
-    except Exception as exc:  # the export is one figure among many: report its failure, do not stop
-        row["c_export"] = {"error": f"{type(exc).__name__}: {str(exc)[:200]}"}
-    row["load_end"] = loadavg()
-    return row
 
 
 # --------------------------------------------------------------------------
@@ -966,9 +990,20 @@ def failures(rows):
     """Everything that went wrong in the run, one line each."""
     out = []
     for r in rows:
+        name = r["name"]
+        if r["infeasible"]:
+            out.append(f"`{name}`: {r['infeasible']} sampled states are infeasible for the exact MPC")
+        for solver, key in (("daqp", "not_optimal"), ("osqp", "not_solved")):
+            v = r.get(solver, {})
+            if "error" in v:
+                out.append(f"`{name}`: {solver.upper()}: {v['error']}")
+            elif v.get(key):
+                out.append(f"`{name}`: {solver.upper()} did not report optimal on {v[key]} states")
+        p = r.get("ppopt", {})
+        if "error" in p and not (p.get("timeout") or p.get("skipped") or "not installed" in p["error"]):
+            out.append(f"`{name}`: PPOPT: {p['error']}")
         if r["status"] != "built":
             continue
-        name = r["name"]
         if r.get("whole_us") is None:
             out.append(f"`{name}`: the whole command failed on {r.get('whole_error')}")
         st = r["startup"]
@@ -980,24 +1015,12 @@ def failures(rows):
             out.append(f"`{name}`: **{r['unsound']} states with a reported bound below their actual error**")
         if r["polished_rel_err_max"] is not None and r["polished_rel_err_max"] > 1e-9:
             out.append(f"`{name}`: a polished state is off by {r['polished_rel_err_max']:.2g} relative (> 1e-9)")
-        if r["infeasible"]:
-            out.append(f"`{name}`: {r['infeasible']} sampled states are infeasible for the exact MPC")
-        for solver, key in (("daqp", "not_optimal"), ("osqp", "not_solved")):
-            v = r.get(solver, {})
-            if "error" in v:
-                out.append(f"`{name}`: {solver.upper()}: {v['error']}")
-            elif v.get(key):
-                out.append(f"`{name}`: {solver.upper()} did not report optimal on {v[key]} states")
         c = r.get("c_export", {})
         if "error" in c and not c["error"].startswith("skipped"):
             out.append(f"`{name}`: C export: {c['error']}")
         for k, v in c.items():
             if isinstance(v, dict) and "error" in v:
                 out.append(f"`{name}`: C export, {k}: {v['error']}")
-        p = r.get("ppopt", {})
-        if "error" in p and not (p.get("timeout") or p.get("skipped") or p["error"].startswith("skipped")
-                                 or "not installed" in p["error"]):
-            out.append(f"`{name}`: PPOPT: {p['error']}")
     return out
 
 
@@ -1036,8 +1059,8 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
              "and the active-set cache as in the file.")
     L.append("- **start-up**: the whole command on 1 state (best of 3).")
     L.append(f"- **DAQP C solve**: DAQP's own timer `info[\"solve_time\"]`, averaged over the first "
-             f"{cfg['solver_states']:.0e} of the same states, cold: `daqp.solve(2H, 2Fx, A, bupper, blower, sense)`, "
-             "a new workspace per state. Input-bounded problems in the simple-bound form (A empty: the bounds "
+             f"{cfg['solver_states']:.0e} of the same states (best of {max(1, cfg['repeats'])} passes, as for the "
+             "network), cold: `daqp.solve(2H, 2Fx, A, bupper, blower, sense)`, a new workspace per state. Input-bounded problems in the simple-bound form (A empty: the bounds "
              "are DAQP's simple bounds on the variables); state-constrained ones with the input bounds as simple "
              "bounds and the state rows as two-sided general rows. `solve_time` excludes DAQP's setup "
              "(`setup_time`, the factorisation of H, reported apart): a C deployment factorises once. "
@@ -1046,7 +1069,11 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append(f"- **OSQP**: one `setup`, then `update(q=...)` (and `l`, `u` where the bounds depend on the state) "
              f"and `solve()` per state, warm started from the previous state, eps_abs = eps_rel = {OSQP_EPS:g}, "
              "no polishing (it printed per call and did not improve the error here), its own timers "
-             "(`solve_time + update_time + polish_time`); same subset as DAQP.")
+             "(`solve_time + update_time + polish_time`); same subset and passes as DAQP.")
+    L.append("- Every time is wall clock (DAQP's and OSQP's timers are too), so on a loaded machine each "
+             "includes the time the process waited for a core; a pass over many states averages that out, "
+             "a best of several passes keeps the least disturbed one. The detail table adds the whole command's "
+             "CPU time (user + sys of the child) and DAQP's median per state, which the load hardly moves.")
     L.append("- **explicit MPC**: PPOPT (`solve_mpqp`, graph algorithm) over the state box, in a subprocess with "
              f"a timeout of {cfg['ppopt_timeout']:.0f} s; online, the sequential search over its regions "
              "vectorised in numpy over a batch of states (per state), and PPOPT's own `evaluate` (per call).")
@@ -1061,19 +1088,19 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
              "DAQP Python call | OSQP, eps 1e-8 | explicit MPC | DAQP C / whole command | target |")
     L.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        if r["status"] != "built":
-            L.append(f"| {r['name']} | {r['kind']} | does not build yet | | | | | | | | |")
-            continue
         d, o, p = r["daqp"], r["osqp"], r["ppopt"]
+        peers = (f"{_f(d.get('solve_us'))} µs | {_f(d.get('python_us'))} µs | {_f(o.get('own_us'))} µs "
+                 f"(error {_f(o.get('err'), '.1g')}) | {_ppopt_cell(p)}")
+        if r["status"] != "built":
+            L.append(f"| {r['name']} | {r['kind']} | does not build yet | - | - | {peers} | - | - |")
+            continue
         q = ratio(r)
         tgt = target_of(r["name"]) if r["kind"] == "input-bounded" else None
         met = "" if tgt is None or q is None else (" (met)" if q >= tgt else " (**missed**)")
         whole = (f"{r['whole_us']:.3g} µs" if r.get("whole_us") is not None
                  else f"failed: {r.get('whole_error', '?')[:60]}")
         L.append(f"| {r['name']} | {r['kind']} | {whole} | {r['kernel_1t_us']:.3g} µs | "
-                 f"{r['kernel_all_us']:.3g} µs ({r['usable_cores']}) | {_f(d.get('solve_us'))} µs | "
-                 f"{_f(d.get('python_us'))} µs | {_f(o.get('own_us'))} µs (error {_f(o.get('err'), '.1g')}) | {_ppopt_cell(p)} | "
-                 f"**{_f(q, '.2f')}x** | "
+                 f"{r['kernel_all_us']:.3g} µs ({r['usable_cores']}) | {peers} | **{_f(q, '.2f')}x** | "
                  f"{'>= ' + format(tgt, 'g') + 'x' + met if tgt else '-'} |")
     L.append("")
     if any(r["status"] != "built" for r in rows):
@@ -1155,15 +1182,16 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append("| problem | outcome | offline | regions | storage | per state, numpy search | PPOPT `evaluate` | "
              "error (search / evaluate) | network: kernel, 1 thread |")
     L.append("|---|---|---|---|---|---|---|---|---|")
-    for r in built:
+    for r in rows:
         p = r["ppopt"]
+        kern = f"{r['kernel_1t_us']:.3g} µs" if r["status"] == "built" else "does not build yet"
         if "error" in p:
-            L.append(f"| {r['name']} | {p['error']} | | | | | | | {r['kernel_1t_us']:.3g} µs |")
+            L.append(f"| {r['name']} | {p['error']} | | | | | | | {kern} |")
             continue
         L.append(f"| {r['name']} | solved ({p['algorithm']}) | {p['offline_s']:.1f} s | {p['regions']} | "
                  f"{p['bytes'] / 1024:.0f} KiB | {p['locate_us']:.3g} µs ({p['locate_states']:.0e} states; "
                  f"{p['unlocated']} in no region) | {p['evaluate_us']:.3g} µs ({p['evaluate_states']} states) | "
-                 f"{p['locate_err']:.2g} / {p['evaluate_err']:.2g} | {r['kernel_1t_us']:.3g} µs |")
+                 f"{p['locate_err']:.2g} / {p['evaluate_err']:.2g} | {kern} |")
     L.append("")
     L.append("PPOPT's LPs and QPs run in gurobipy (its default; pip's gurobipy carries a size-limited licence). "
              "Its `evaluate` is a Python loop over the regions; the numpy search is the same sequential "
@@ -1205,23 +1233,28 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append("")
 
     L.append("## Detail\n")
-    L.append("| problem | load avg at start / end | DAQP: setup, iterations, not optimal, error | OSQP: iterations, "
-             "not solved, error | whole command JSON: layers mean / max, polished, uncertified, fallback | "
-             "build chose |")
-    L.append("|---|---|---|---|---|---|")
-    for r in built:
-        d, o, w = r["daqp"], r["osqp"], r["whole_json"]
+    L.append("| problem | load avg at start / end | whole command: wall, CPU per state | DAQP: median solve, setup, "
+             "iterations, not optimal, error | OSQP: iterations, not solved, error | whole command JSON: layers "
+             "mean / max, polished, uncertified, fallback | build chose |")
+    L.append("|---|---|---|---|---|---|---|")
+    for r in rows:
+        d, o, w = r["daqp"], r["osqp"], r.get("whole_json", {})
         ch = r["build"]["json"].get("chosen", {})
-        dc = ("; ".join([f"{_f(d.get('setup_us'))} µs", f"{_f(d.get('iterations_mean'), '.2f')}",
+        dc = ("; ".join([f"{_f(d.get('solve_us_median'))} µs", f"{_f(d.get('setup_us'))} µs", f"{_f(d.get('iterations_mean'), '.2f')}",
                          f"{d.get('not_optimal')}", f"{_f(d.get('err'), '.2g')}", d.get("form", "")])
               if "error" not in d else d["error"])
         oc = ("; ".join([f"{_f(o.get('iterations_mean'), '.1f')}", f"{o.get('not_solved')}",
                          f"{_f(o.get('err'), '.2g')}"]) if "error" not in o else o["error"])
-        L.append(f"| {r['name']} | {r['load_start']} / {r['load_end']} | {dc} | {oc} | "
-                 f"{w.get('layers_mean', float('nan')):.2f} / {w.get('layers_max')}, "
-                 f"{100 * w.get('polished', float('nan')):.2f}%, {w.get('uncertified')}, "
-                 f"{w.get('fallback_exact')} | {r['build']['json'].get('scaling')} scaling, gain "
-                 f"{ch.get('gain')}, {ch.get('schedule')} |")
+        if w:
+            wc = (f"{w['layers_mean']:.2f} / {w['layers_max']}, {100 * w['polished']:.2f}%, {w['uncertified']}, "
+                  f"{w['fallback_exact']}")
+        else:
+            wc = "does not build yet" if r["status"] != "built" else f"failed: {r.get('whole_error')}"
+        bc = (f"{r['build']['json'].get('scaling')} scaling, gain {ch.get('gain')}, {ch.get('schedule')}"
+              if r["status"] == "built" else "-")
+        cpu = (f"{r['whole_us']:.3g} µs, {w['_cpu_s'] / r['whole_s'] * r['whole_us']:.3g} µs"
+               if w and r.get("whole_s") else "-")
+        L.append(f"| {r['name']} | {r['load_start']} / {r['load_end']} | {cpu} | {dc} | {oc} | {wc} | {bc} |")
     L.append("")
     L.append("Commands run (per problem, in a temporary directory):\n")
     for r in [r for r in built if r.get("whole_cmd")][:1]:

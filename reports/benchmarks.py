@@ -611,6 +611,9 @@ int main(int argc, char **argv) {
 """
 
 
+C_BIG = 16 * 2**20  # bytes of C source above which only the default variant is compiled
+
+
 def c_export_times(built, X, *, per_state_s, budget_s, pin):
     """Per-call time of the C export from a C driver: early exit at -O2 and -O3 -march=native, fixed depth."""
     from lurie_cert.export import export_c
@@ -632,7 +635,13 @@ def c_export_times(built, X, *, per_state_s, budget_s, pin):
                     ("early exit, -O3 -march=native", ["-O3", "-march=native", "-std=c99"], k, 3),
                     (f"fixed depth {built.depth}, no polish, -O2", ["-O2", "-std=c99", "-DLURIE_NET_EARLY_EXIT=0"],
                      fixed_k, 1))
+        big = out["source_bytes"] > C_BIG
         for label, flags, count, passes in variants:
+            if big and label != variants[0][0]:
+                # a cache of thousands of active sets is tens of MB of C literals: one compile takes
+                # minutes, so only the default build is timed
+                out[label] = {"skipped": f"not compiled: {out['source_bytes'] / 2**20:.0f} MiB of source"}
+                continue
             exe = tmp / "drv"
             t = time.perf_counter()
             try:
@@ -939,7 +948,7 @@ def fig_work(path, rows):
     built = [r for r in rows if r["status"] == "built"]
     if not built:
         return False
-    fig, ax = plt.subplots(figsize=(7.5, 0.5 * len(built) + 2.0))
+    fig, ax = plt.subplots(figsize=(8.5, 0.5 * len(built) + 2.0))
     y = np.arange(len(built))
     ax.barh(y, [r["depth"] for r in built], color="lightgray", label="certified depth (a priori, worst case)")
     ax.barh(y, [r["layers_max"] for r in built], height=0.5, color="tab:green", label="layers used, max")
@@ -951,7 +960,7 @@ def fig_work(path, rows):
     ax.set_yticklabels([f"{r['name']} ({r['units']} units)" for r in built], fontsize=8)
     ax.invert_yaxis()
     ax.set_xscale("log")
-    ax.set_xlim(0.7, max(r["depth"] for r in built) * 60)
+    ax.set_xlim(0.7, max(r["depth"] for r in built) * 800)
     ax.set_xlabel("layers (log scale)")
     ax.set_title("Work per state: certified depth against layers used (verified polish, active-set cache)",
                  fontsize=9, pad=24)
@@ -1213,12 +1222,17 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
 
         def cell(k):
             v = c.get(k, {})
-            return v.get("error", "?") if "ns" not in v else f"{v['ns'] / 1000:.3g} µs"
+            if "ns" in v:
+                return f"{v['ns'] / 1000:.3g} µs (compile {v['compile_s']:.0f} s)"
+            return v.get("error") or v.get("skipped") or "?"
 
         e = c.get(keys[0], {})
         counts = (f"{e['certified']} / {e['polished']} / {e['uncertified']}" if "ns" in e else "-")
-        L.append(f"| {r['name']} | {c['states']} | {cell(keys[0])} | {cell(keys[1])} | {cell(keys[2])} "
-                 f"({c[keys[2]].get('states', '?')} states) | {counts} | {c['source_bytes'] / 1024:.0f} KiB |")
+        fixed = cell(keys[2]) + (f" ({c[keys[2]]['states']} states)" if "ns" in c[keys[2]] else "")
+        size = c["source_bytes"]
+        size = f"{size / 2**20:.1f} MiB" if size >= 2**20 else f"{size / 1024:.0f} KiB"
+        L.append(f"| {r['name']} | {c['states']} | {cell(keys[0])} | {cell(keys[1])} | {fixed} | {counts} | "
+                 f"{size} |")
     L.append("")
     L.append("One state per call is scalar code; the batch kernel runs several states side by side in SIMD "
              "lanes, which is most of the gap between the two.\n")
@@ -1280,7 +1294,7 @@ def main(argv=None):
     ap.add_argument("--ppopt-timeout", type=float, help="seconds per PPOPT run (default 600)")
     ap.add_argument("--no-ppopt", action="store_true", help="skip explicit MPC")
     ap.add_argument("--ppopt-all", action="store_true",
-                    help="run PPOPT even where a smaller problem of the same system timed out")
+                    help="run PPOPT even where a smaller problem of the same system (A, B) timed out")
     ap.add_argument("--no-c-export", action="store_true", help="skip the C export timing")
     ap.add_argument("--pin", type=int, metavar="CPU", help="pin single-core measurements to this CPU")
     ap.add_argument("--out", type=Path, default=ROOT / "reports",
@@ -1316,15 +1330,20 @@ def main(argv=None):
     def log(msg):
         print(f"{time.strftime('%H:%M:%S')} {msg} (load {loadavg()[0]})", file=sys.stderr, flush=True)
 
-    timed_out = []  # (name, n, nu, rows) of problems whose PPOPT run timed out
+    timed_out = []  # (name, problem, qp) of problems whose PPOPT run timed out
 
     def ppopt_skip(name, qp):
+        # The same system (A, B) with no fewer decision variables and constraint rows has at least
+        # as many critical regions in practice: the mpQP of the smaller horizon embeds in it.
         if args.ppopt_all:
             return None
-        for other, n, nu, nrows in timed_out:
-            if qp.n >= n and qp.nu >= nu and qp.network_rows.size >= nrows:
-                return (f"not run: PPOPT timed out on {other}, which has no more states, decision "
-                        f"variables or constraint rows ({n}, {nu}, {nrows} against {qp.n}, {qp.nu}, "
+        prob = load_suite_problem(paths[name])[0]
+        for other, oprob, oqp in timed_out:
+            same = (oprob.A.shape == prob.A.shape and oprob.B.shape == prob.B.shape
+                    and np.array_equal(oprob.A, prob.A) and np.array_equal(oprob.B, prob.B))
+            if same and qp.nu >= oqp.nu and qp.network_rows.size >= oqp.network_rows.size:
+                return (f"not run: PPOPT timed out on {other}, the same system with no more decision "
+                        f"variables ({oqp.nu} against {qp.nu}) or constraint rows ({oqp.network_rows.size} against "
                         f"{qp.network_rows.size}); --ppopt-all runs it anyway")
         return None
 
@@ -1337,8 +1356,8 @@ def main(argv=None):
                               skip_ppopt="skipped (--no-ppopt)" if args.no_ppopt else None,
                               ppopt_skip_reason=ppopt_skip, log=log, c_export=not args.no_c_export)
             if r.get("ppopt", {}).get("timeout"):
-                qp = as_qp(load_suite_problem(paths[name])[0])
-                timed_out.append((name, qp.n, qp.nu, qp.network_rows.size))
+                prob = load_suite_problem(paths[name])[0]
+                timed_out.append((name, prob, as_qp(prob)))
             rows.append(r)
             (work / "summary.json").write_text(json.dumps(rows, indent=1, default=str))
     finished = {"t": time.perf_counter(), "load": loadavg()}

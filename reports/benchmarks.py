@@ -773,6 +773,8 @@ def _bench_network(row, net_path, X, exact_u, feasible, cfg, d, *, pin, log):
         row["whole_cmd"] = wcmd
         Uc = np.load(u_path)
         row["whole_vs_kernel"] = float(np.abs(Uc - U_kernel).max()) if not fallback else None
+        e = np.abs(Uc[:ne] - exact_u).max(axis=1)
+        row["whole_err_max"] = float(e[feasible].max()) if feasible.any() else None
         del Uc
     except CommandFailed as exc:
         row["whole_us"] = None
@@ -950,14 +952,19 @@ def fig_work(path, rows):
         return False
     fig, ax = plt.subplots(figsize=(8.5, 0.5 * len(built) + 2.0))
     y = np.arange(len(built))
-    ax.barh(y, [r["depth"] for r in built], color="lightgray", label="certified depth (a priori, worst case)")
+    ax.barh(y, [r["depth"] for r in built], color="lightgray",
+            label="certified depth (a priori, worst case) / measured cap (no certificate)")
     ax.barh(y, [r["layers_max"] for r in built], height=0.5, color="tab:green", label="layers used, max")
     ax.plot([r["layers_mean"] for r in built], y, "k|", ms=14, mew=2, label="layers used, mean")
     for yi, r in zip(y, built):
-        ax.text(r["depth"] * 1.1, yi, f"depth {r['depth']}, max {r['layers_max']}, mean {r['layers_mean']:.2f}; "
+        ax.text(r["depth"] * 1.1, yi, f"{'depth' if r['claim'] == 'certified' else 'measured cap'} {r['depth']}, "
+                f"max {r['layers_max']}, mean {r['layers_mean']:.2f}; "
                 f"{100 * r['polished']:.1f}% polished", va="center", fontsize=7)
     ax.set_yticks(y)
     ax.set_yticklabels([f"{r['name']} ({r['units']} units)" for r in built], fontsize=8)
+    for bar, r in zip(ax.patches[: len(built)], built):
+        if r["claim"] != "certified":
+            bar.set_hatch("//")
     ax.invert_yaxis()
     ax.set_xscale("log")
     ax.set_xlim(0.7, max(r["depth"] for r in built) * 800)
@@ -1126,19 +1133,28 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
             L.append(f"![{name}](figures/{name}.png)\n")
 
     L.append("## The network's work and soundness\n")
-    L.append("| problem | units | claim | certified depth | layers mean / max | solves per state | polished | "
-             "cached sets | uncertified | max error | max bound | unsound | polished rel. error max | "
-             "build (offline) |")
-    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    L.append("| problem | units | claim | certified depth / measured cap | layers mean / max | solves per state | "
+             "polished | cached sets | uncertified | max error | max bound | unsound | polished rel. error max | "
+             "whole command max error | build (offline) |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in built:
-        L.append(f"| {r['name']} | {r['units']} | {r['claim']} | {r['depth']} | {r['layers_mean']:.2f} / "
+        depth = str(r["depth"]) if r["claim"] == "certified" else f"cap {r['depth']} (measured)"
+        L.append(f"| {r['name']} | {r['units']} | {r['claim']} | {depth} | {r['layers_mean']:.2f} / "
                  f"{r['layers_max']} | {r['solves_mean']:.2f} | {100 * r['polished']:.2f}% | {r['cached_sets']} | "
                  f"{r['uncertified']} of {N:.0e} | {r['err_max']:.2g} | {r['bound_max']:.2g} | "
                  f"**{r['unsound']}** of {r['exact_states']:.0e} | {_f(r['polished_rel_err_max'], '.2g')} | "
+                 f"{_f(r.get('whole_err_max'), '.2g')}{' (fallback exact)' if r['fallback'] else ''} | "
                  f"{r['build']['seconds']:.0f} s |")
     L.append("")
-    L.append("*layers, solves, polished, uncertified*: on all the states, from the in-process kernel (the whole "
-             "command's JSON gives the same layers and polished fraction, listed in the detail table). "
+    L.append("*layers, solves, polished, uncertified*: on all the states, from the in-process kernel without "
+             "fallback (the whole command's JSON gives the same layers and polished fraction, listed in the "
+             "detail table). *max error, max bound, unsound*: the kernel's output and reported bound on the "
+             "exact subset. *whole command max error*: the command's U.npy on the exact subset (with "
+             "`--fallback exact` for measured networks: uncertified states solved exactly). "
+             "*certified depth / measured cap*: a certified network never runs past its a priori depth, "
+             "inside which its bound holds over the box; a measured network (no convergence certificate can "
+             "exist: state constraints, DESIGN-NOTES §2) stops at a cap met on the build's samples, and "
+             "each of its answers is certified at run time or counted as uncertified. "
              "*polished rel. error*: |u0 - u0*|_inf / max(1, |u0*|_inf) over the polished states of the exact "
              "subset (issue 14: at most 1e-9). *build*: wall clock of `lurie-cert build` "
              + ("with `--samples " + str(cfg["build_samples"]) + "`" if cfg["build_samples"] else
@@ -1161,6 +1177,25 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     if N < 1_000_000:
         L.append(f"(This run used {N:.0e} states, not the issue's 1e6: the fixed start-up weighs "
                  f"{1_000_000 / N:.0f} times more per state here.)\n")
+
+    sc = [r for r in built if r["kind"] == "state-constrained"]
+    L.append("## Targets (issue 8, state-constrained problems)\n")
+    L.append(f"On random feasible states of the box: at least 99% certified at tol 1e-6 within the cap, no state "
+             f"with a reported bound below its actual error, and with `--fallback exact` every state correct to "
+             f"1e-9 (here on the exact subset of {cfg['exact_states']:.0e} states).\n")
+    if not sc:
+        L.append("No state-constrained problem built in this run.\n")
+    else:
+        L.append("| problem | certified within the cap | unsound | whole command (fallback exact) max error | "
+                 "verdict |")
+        L.append("|---|---|---|---|---|")
+        for r in sc:
+            share = 1 - r["uncertified"] / N
+            we = r.get("whole_err_max")
+            ok = share >= 0.99 and r["unsound"] == 0 and we is not None and we <= 1e-9
+            L.append(f"| {r['name']} | {100 * share:.3f}% ({r['uncertified']} of {N:.0e} uncertified) | "
+                     f"{r['unsound']} | {_f(we, '.2g')} | {'met' if ok else '**missed**'} |")
+        L.append("")
 
     L.append("## Start-up\n")
     L.append("The whole command on one state (target: at most 0.3 s). *phases* are timed inside one Python process "

@@ -77,10 +77,12 @@ DAQP_INF = 1e30  # DAQP's infinity (DAQP_INF in its constants.h)
 TARGET = {"seed": 5.0}
 TARGET_DEFAULT = 1.0
 
-FULL = {"states": 1_000_000, "solver_states": 20_000, "exact_states": 10_000, "repeats": 3,
-        "ppopt_timeout": 600.0, "ppopt_eval": 2000, "c_seconds": 5.0, "build_samples": None}
-QUICK = {"states": 20_000, "solver_states": 500, "exact_states": 500, "repeats": 1,
-         "ppopt_timeout": 60.0, "ppopt_eval": 200, "c_seconds": 0.5, "build_samples": 200}
+FULL = {"states": 1_000_000, "states_constrained": 100_000, "solver_states": 20_000, "exact_states": 10_000, "repeats": 3,
+        "ppopt_timeout": 600.0, "ppopt_eval": 2000, "c_seconds": 5.0, "build_samples": None,
+        "osqp_budget": 120.0}
+QUICK = {"states": 20_000, "states_constrained": 20_000, "solver_states": 500, "exact_states": 500, "repeats": 1,
+         "ppopt_timeout": 60.0, "ppopt_eval": 200, "c_seconds": 0.5, "build_samples": 200,
+        "osqp_budget": 10.0}
 QUICK_PROBLEMS = ("seed", "double_integrator", "double_integrator_state")
 
 THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
@@ -187,6 +189,40 @@ def box_arg(lo, hi):
 # --------------------------------------------------------------------------
 # 1. build
 # --------------------------------------------------------------------------
+
+def code_key(path, samples):
+    """What a build depends on: the library's source, the problem file, the options."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in sorted((ROOT / "lurie_cert").rglob("*")):
+        if f.suffix in (".py", ".c", ".h") and f.is_file():
+            h.update(f.relative_to(ROOT).as_posix().encode())
+            h.update(f.read_bytes())
+    h.update(Path(path).read_bytes())
+    h.update(repr((TOL, samples)).encode())
+    return h.hexdigest()[:16]
+
+
+def build_cached(path, meta, net_path, samples, build_dir):
+    """``build``, or its earlier result from ``build_dir`` if the same code built the same problem."""
+    if build_dir is None:
+        return build(path, meta, net_path, samples)
+    build_dir.mkdir(parents=True, exist_ok=True)
+    key = code_key(path, samples)
+    side, net = build_dir / f"{meta['name']}.build.json", build_dir / f"{meta['name']}.npz"
+    if side.exists():
+        old = json.loads(side.read_text())
+        if old.get("key") == key and (not old["build"]["ok"] or net.exists()):
+            if old["build"]["ok"]:
+                shutil.copyfile(net, net_path)
+            return {**old["build"], "reused": key}
+    b = build(path, meta, net_path, samples)
+    if b["ok"]:
+        shutil.copyfile(net_path, net)
+    side.write_text(json.dumps({"key": key, "build": b}, default=str))
+    return b
+
 
 def build(path, meta, net_path, samples):
     cmd = lurie_cmd() + ["build", str(path), "--tol", repr(TOL),
@@ -436,7 +472,7 @@ def daqp_times(qp, form, X, exact_u, *, pin, repeats=1):
             if k == 0 else f"simple bounds on the {qp.nu} inputs + {k} two-sided general rows"}
 
 
-def osqp_times(qp, form, X, exact_u, *, pin, repeats=1):
+def osqp_times(qp, form, X, exact_u, *, pin, repeats=1, budget_s=np.inf):
     """OSQP: one setup, then update + solve per state, warm started, eps 1e-8; its own timers."""
     try:
         import osqp
@@ -458,10 +494,14 @@ def osqp_times(qp, form, X, exact_u, *, pin, repeats=1):
     status = np.empty(X.shape[0], dtype=int)
     iters = np.empty(X.shape[0], dtype=int)
     best_own, best_wall = np.inf, np.inf
+    count = X.shape[0]
     with pin:
-        for _ in range(max(1, repeats)):  # passes over the same states, warm start carried along
+        for rep in range(max(1, repeats)):  # passes over the same states, warm start carried along
             t = time.perf_counter()
-            for i in range(X.shape[0]):
+            for i in range(count):
+                if rep == 0 and i and time.perf_counter() - t > budget_s:
+                    count = i  # OSQP at eps 1e-8 can take 1e5 iterations a state: keep the run bounded
+                    break
                 if state_dependent:
                     solver.update(q=Fx2[i], l=L[i], u=Uu[i])
                 else:
@@ -473,11 +513,13 @@ def osqp_times(qp, form, X, exact_u, *, pin, repeats=1):
                 status[i] = info.status_val
                 iters[i] = info.iter
             best_wall = min(best_wall, time.perf_counter() - t)
-            best_own = min(best_own, own.mean())
-    ne = min(exact_u.shape[0], X.shape[0])
-    return {"states": int(X.shape[0]), "passes": max(1, repeats), "own_us": float(best_own * 1e6),
-            "python_us": float(best_wall / X.shape[0] * 1e6),
-            "iterations_mean": float(iters.mean()), "not_solved": int(np.count_nonzero(status != 1)),
+            best_own = min(best_own, own[:count].mean())
+    ne = min(exact_u.shape[0], count)
+    return {"states": int(count), "passes": max(1, repeats), "own_us": float(best_own * 1e6),
+            "python_us": float(best_wall / count * 1e6), "budget_s": budget_s,
+            "cut": count < X.shape[0],
+            "iterations_mean": float(iters[:count].mean()),
+            "not_solved": int(np.count_nonzero(status[:count] != 1)),
             "err": float(np.abs(U[:ne] - exact_u[:ne]).max())}
 
 
@@ -676,10 +718,11 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     d.mkdir(parents=True, exist_ok=True)
     net_path = d / "net.npz"
     log(f"[{name}] build")
-    b = build(path, meta, net_path, cfg["build_samples"])
+    b = build_cached(path, meta, net_path, cfg["build_samples"], cfg.get("build_dir"))
     row["build"] = b
     row["status"] = "built" if b["ok"] else "no build"
-    N = cfg["states"]
+    N = cfg["states"] if meta["kind"] == "input-bounded" else cfg["states_constrained"]
+    row["states"] = N
     ns = min(cfg["solver_states"], N)
     ne = min(cfg["exact_states"], N)
     kl = min(100_000, N)  # states for the explicit-MPC point location
@@ -702,7 +745,8 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     log(f"[{name}] DAQP on {ns} states")
     row["daqp"] = daqp_times(qp, form, X[:ns], exact_u, pin=pin, repeats=cfg["repeats"])
     log(f"[{name}] OSQP on {ns} states")
-    row["osqp"] = osqp_times(qp, form, X[:ns], exact_u, pin=pin, repeats=cfg["repeats"])
+    row["osqp"] = osqp_times(qp, form, X[:ns], exact_u, pin=pin, repeats=cfg["repeats"],
+                             budget_s=cfg["osqp_budget"])
 
     reason = skip_ppopt or ppopt_skip_reason(name, qp)
     if reason:
@@ -755,8 +799,11 @@ def _bench_network(row, net_path, X, exact_u, feasible, cfg, d, *, pin, log):
     row["backend"] = res.backend
     err = np.abs(res.U[:ne] - exact_u).max(axis=1)
     ok = feasible
-    row["err_max"] = float(err[ok].max()) if ok.any() else float("nan")
-    row["bound_max"] = float(res.bound.max())
+    cert = ok & (res.bound[:ne] <= built.tol)  # an uncertified state reports no bound (inf): not an error claim
+    row["err_max"] = float(err[cert].max()) if cert.any() else None
+    row["err_max_uncertified"] = float(err[ok & ~cert].max()) if (ok & ~cert).any() else None
+    finite = res.bound[np.isfinite(res.bound)]
+    row["bound_max"] = float(finite.max()) if finite.size else None
     row["unsound"] = int(np.count_nonzero(err[ok] > res.bound[:ne][ok]))
     pol = res.polished[:ne] & ok
     rel = err / np.maximum(1.0, np.abs(exact_u).max(axis=1))
@@ -800,8 +847,9 @@ def ratio(r):
     return d["solve_us"] / r["whole_us"]
 
 
-def explain(r, N):
+def explain(r):
     """Why the network misses DAQP's C solve time (generated from the measured figures)."""
+    N = r["states"]
     d = r["daqp"]["solve_us"]
     need = target_of(r["name"])
     lines = []
@@ -900,7 +948,7 @@ def fig_speed(path, rows):
     return True
 
 
-def fig_ratio(path, rows, N):
+def fig_ratio(path, rows):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -913,7 +961,9 @@ def fig_ratio(path, rows, N):
     y = np.arange(len(built))
     whole = [ratio(r) or np.nan for r in built]
     kern = [r["daqp"]["solve_us"] / r["kernel_1t_us"] for r in built]
-    ax.barh(y - 0.18, whole, height=0.34, color="tab:green", label=f"whole command ({N:.0e} states)")
+    counts = sorted({r["states"] for r in built})
+    ax.barh(y - 0.18, whole, height=0.34, color="tab:green",
+            label=f"whole command ({', '.join(f'{c:.0e}' for c in counts)} states)")
     ax.barh(y + 0.18, kern, height=0.34, color="yellowgreen", label="kernel, 1 thread")
     for yi, r in zip(y, built):
         ax.plot([target_of(r["name"])] * 2, [yi - 0.42, yi + 0.42], color="k", lw=1.5)
@@ -1065,7 +1115,8 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append("")
     L.append("## What each figure includes\n")
     L.append(f"- **whole command**: `lurie-cert evaluate NET.npz --states X.npy --output U.npy --threads 1 --json` "
-             f"on {N:.0e} states, wall clock of the subprocess, best of {max(1, cfg['repeats'])}: Python start-up, "
+             f"on {N:.0e} states per input-bounded problem ({cfg['states_constrained']:.0e} per state-constrained "
+             f"one: issue 8 asks for 1e4, and their networks are slower), wall clock of the subprocess, best of {max(1, cfg['repeats'])}: Python start-up, "
              "imports (numpy and the package), loading the network file and re-verifying its certificate in "
              "numpy (LMI at the stored rate, depth bound, cache laws re-derived), reading X.npy, the kernel on 1 "
              "thread, writing U.npy and the JSON line. State-constrained (\"measured\") networks add "
@@ -1085,7 +1136,8 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append(f"- **OSQP**: one `setup`, then `update(q=...)` (and `l`, `u` where the bounds depend on the state) "
              f"and `solve()` per state, warm started from the previous state, eps_abs = eps_rel = {OSQP_EPS:g}, "
              "no polishing (it printed per call and did not improve the error here), its own timers "
-             "(`solve_time + update_time + polish_time`); same subset and passes as DAQP.")
+             "(`solve_time + update_time + polish_time`); same subset and passes as DAQP, except that its "
+             f"first pass stops after {cfg['osqp_budget']:.0f} s (the states it reached are given in the table).")
     L.append("- Every time is wall clock (DAQP's and OSQP's timers are too), so on a loaded machine each "
              "includes the time the process waited for a core; a pass over many states averages that out, "
              "a best of several passes keeps the least disturbed one. The detail table adds the whole command's "
@@ -1099,14 +1151,16 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append("")
 
     built = [r for r in rows if r["status"] == "built"]
-    L.append(f"## Speed per state ({N:.0e} states per problem; solvers on the first {cfg['solver_states']:.0e})\n")
+    L.append(f"## Speed per state ({N:.0e} states per input-bounded problem, {cfg['states_constrained']:.0e} per "
+             f"state-constrained one; solvers on the first {cfg['solver_states']:.0e})\n")
     L.append("| problem | kind | whole command | kernel, 1 thread | kernel, all cores | DAQP C solve | "
              "DAQP Python call | OSQP, eps 1e-8 | explicit MPC | DAQP C / whole command | target |")
     L.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         d, o, p = r["daqp"], r["osqp"], r["ppopt"]
-        peers = (f"{_f(d.get('solve_us'))} µs | {_f(d.get('python_us'))} µs | {_f(o.get('own_us'))} µs "
-                 f"(error {_f(o.get('err'), '.1g')}) | {_ppopt_cell(p)}")
+        cut = f", {o['states']} states" if o.get("cut") else ""
+        peers = (f"{_f(d.get('solve_us'))} µs (median {_f(d.get('solve_us_median'))}) | {_f(d.get('python_us'))} µs | {_f(o.get('own_us'))} µs "
+                 f"(error {_f(o.get('err'), '.1g')}{cut}) | {_ppopt_cell(p)}")
         if r["status"] != "built":
             L.append(f"| {r['name']} | {r['kind']} | does not build yet | - | - | {peers} | - | - |")
             continue
@@ -1134,22 +1188,24 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
 
     L.append("## The network's work and soundness\n")
     L.append("| problem | units | claim | certified depth / measured cap | layers mean / max | solves per state | "
-             "polished | cached sets | uncertified | max error | max bound | unsound | polished rel. error max | "
+             "polished | cached sets | uncertified | max error, certified states | max finite bound | unsound | "
+             "polished rel. error max | "
              "whole command max error | build (offline) |")
     L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in built:
         depth = str(r["depth"]) if r["claim"] == "certified" else f"cap {r['depth']} (measured)"
         L.append(f"| {r['name']} | {r['units']} | {r['claim']} | {depth} | {r['layers_mean']:.2f} / "
                  f"{r['layers_max']} | {r['solves_mean']:.2f} | {100 * r['polished']:.2f}% | {r['cached_sets']} | "
-                 f"{r['uncertified']} of {N:.0e} | {r['err_max']:.2g} | {r['bound_max']:.2g} | "
+                 f"{r['uncertified']} of {r['states']:.0e} | {_f(r['err_max'], '.2g')} | {_f(r['bound_max'], '.2g')} | "
                  f"**{r['unsound']}** of {r['exact_states']:.0e} | {_f(r['polished_rel_err_max'], '.2g')} | "
                  f"{_f(r.get('whole_err_max'), '.2g')}{' (fallback exact)' if r['fallback'] else ''} | "
                  f"{r['build']['seconds']:.0f} s |")
     L.append("")
     L.append("*layers, solves, polished, uncertified*: on all the states, from the in-process kernel without "
              "fallback (the whole command's JSON gives the same layers and polished fraction, listed in the "
-             "detail table). *max error, max bound, unsound*: the kernel's output and reported bound on the "
-             "exact subset. *whole command max error*: the command's U.npy on the exact subset (with "
+             "detail table). *max error, max finite bound, unsound*: the kernel's output and reported bound on "
+             "the exact subset; an uncertified state's bound is above the tolerance (inf where the polish "
+             "found nothing), which it reports, so its error is not in the max error (issue 8's table has it). *whole command max error*: the command's U.npy on the exact subset (with "
              "`--fallback exact` for measured networks: uncertified states solved exactly). "
              "*certified depth / measured cap*: a certified network never runs past its a priori depth, "
              "inside which its bound holds over the box; a measured network (no convergence certificate can "
@@ -1158,12 +1214,16 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
              "*polished rel. error*: |u0 - u0*|_inf / max(1, |u0*|_inf) over the polished states of the exact "
              "subset (issue 14: at most 1e-9). *build*: wall clock of `lurie-cert build` "
              + ("with `--samples " + str(cfg["build_samples"]) + "`" if cfg["build_samples"] else
-                "with its default 2000 samples") + ".\n")
+                "with its default 2000 samples")
+             + ("; networks built earlier by the same library source (`--build-dir`, key "
+                + ", ".join(sorted({r["build"]["reused"] for r in built if r["build"].get("reused")}))
+                + ") are reused, with their original build time" if any(r["build"].get("reused") for r in built)
+                else "") + ".\n")
 
     misses = [r for r in built if r["kind"] == "input-bounded" and ratio(r) is not None
               and ratio(r) < target_of(r["name"])]
     L.append("## Targets (issue 14)\n")
-    L.append(f"On {N:.0e} states the whole command should be faster per state than DAQP's C solve on every "
+    L.append(f"On 1e6 states the whole command should be faster per state than DAQP's C solve on every "
              "input-bounded problem, and at least 5x faster on the seed.\n")
     ib = [r for r in built if r["kind"] == "input-bounded"]
     if not ib:
@@ -1171,12 +1231,12 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     elif not misses:
         L.append("Met on every input-bounded problem run here.\n")
     for r in misses:
-        L.append(f"- **{r['name']}** misses: {explain(r, N)}")
+        L.append(f"- **{r['name']}** misses: {explain(r)}")
     if misses:
         L.append("")
     if N < 1_000_000:
-        L.append(f"(This run used {N:.0e} states, not the issue's 1e6: the fixed start-up weighs "
-                 f"{1_000_000 / N:.0f} times more per state here.)\n")
+        L.append(f"(This run used {N:.0e} states per input-bounded problem, not the issue's 1e6: the fixed "
+                 f"start-up weighs {1_000_000 / N:.0f} times more per state here.)\n")
 
     sc = [r for r in built if r["kind"] == "state-constrained"]
     L.append("## Targets (issue 8, state-constrained problems)\n")
@@ -1186,15 +1246,16 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     if not sc:
         L.append("No state-constrained problem built in this run.\n")
     else:
-        L.append("| problem | certified within the cap | unsound | whole command (fallback exact) max error | "
-                 "verdict |")
-        L.append("|---|---|---|---|---|")
+        L.append("| problem | certified within the cap | unsound | max error of the uncertified states (network "
+                 "output at the cap) | whole command (fallback exact) max error | verdict |")
+        L.append("|---|---|---|---|---|---|")
         for r in sc:
-            share = 1 - r["uncertified"] / N
+            share = 1 - r["uncertified"] / r["states"]
             we = r.get("whole_err_max")
             ok = share >= 0.99 and r["unsound"] == 0 and we is not None and we <= 1e-9
-            L.append(f"| {r['name']} | {100 * share:.3f}% ({r['uncertified']} of {N:.0e} uncertified) | "
-                     f"{r['unsound']} | {_f(we, '.2g')} | {'met' if ok else '**missed**'} |")
+            L.append(f"| {r['name']} | {100 * share:.3f}% ({r['uncertified']} of {r['states']:.0e} uncertified) | "
+                     f"{r['unsound']} | {_f(r.get('err_max_uncertified'), '.2g')} | {_f(we, '.2g')} | "
+                     f"{'met' if ok else '**missed**'} |")
         L.append("")
 
     L.append("## Start-up\n")
@@ -1275,7 +1336,7 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     fails = failures(rows)
     L.append("## Failures met in this run\n")
     if fails:
-        L.append("Each is a finding to fix (in lurie-cert or in this script), never hidden by the figures above:\n")
+        L.append("Listed so that the figures above are read with them:\n")
         L.extend(f"- {f}" for f in fails)
     else:
         L.append("None: every command ran, every solver reported optimal, every bound held.")
@@ -1322,7 +1383,9 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true",
                     help=f"small sizes and the problems {', '.join(QUICK_PROBLEMS)} (a smoke run)")
     ap.add_argument("--problems", help="comma-separated suite names (default: all; with --quick: a few)")
-    ap.add_argument("--states-count", type=int, help="states per problem (default 1e6; --quick 2e4)")
+    ap.add_argument("--states-count", type=int, help="states per input-bounded problem (default 1e6; --quick 2e4)")
+    ap.add_argument("--states-count-constrained", type=int,
+                    help="states per state-constrained problem (default 1e5; --quick 2e4)")
     ap.add_argument("--solver-states", type=int, help="states for DAQP and OSQP (default 2e4)")
     ap.add_argument("--exact-states", type=int, help="states for the exact check (default 1e4)")
     ap.add_argument("--repeats", type=int, help="repeats of each timing (default 3; --quick 1)")
@@ -1331,17 +1394,23 @@ def main(argv=None):
     ap.add_argument("--ppopt-all", action="store_true",
                     help="run PPOPT even where a smaller problem of the same system (A, B) timed out")
     ap.add_argument("--no-c-export", action="store_true", help="skip the C export timing")
+    ap.add_argument("--build-dir", type=Path,
+                    help="keep the built networks here and reuse them while the library source, the problem "
+                         "file and the options are unchanged (the build time reported is the original one)")
+    ap.add_argument("--build-only", action="store_true", help="build (into --build-dir) and stop")
     ap.add_argument("--pin", type=int, metavar="CPU", help="pin single-core measurements to this CPU")
     ap.add_argument("--out", type=Path, default=ROOT / "reports",
                     help="directory for benchmarks.md and figures/ (default: reports/)")
     args = ap.parse_args(argv)
 
     cfg = dict(QUICK if args.quick else FULL)
-    for key, val in (("states", args.states_count), ("solver_states", args.solver_states),
+    for key, val in (("states", args.states_count), ("states_constrained", args.states_count_constrained),
+                     ("solver_states", args.solver_states),
                      ("exact_states", args.exact_states), ("repeats", args.repeats),
                      ("ppopt_timeout", args.ppopt_timeout)):
         if val is not None:
             cfg[key] = val
+    cfg["build_dir"] = args.build_dir
     paths = {p.stem: p for p in suite_paths()}
     if args.problems:
         names = [s.strip() for s in args.problems.split(",") if s.strip()]
@@ -1382,6 +1451,19 @@ def main(argv=None):
                         f"{qp.network_rows.size}); --ppopt-all runs it anyway")
         return None
 
+    if args.build_only:
+        if args.build_dir is None:
+            ap.error("--build-only needs --build-dir")
+        for name in names:
+            problem, meta = load_suite_problem(paths[name])
+            log(f"[{name}] build")
+            d = work / name
+            d.mkdir(parents=True, exist_ok=True)
+            b = build_cached(paths[name], meta, d / "net.npz", cfg["build_samples"], args.build_dir)
+            log(f"[{name}] {'built' if b['ok'] else 'no build'} in {b['seconds']:.0f} s"
+                f"{' (reused)' if b.get('reused') else ''}")
+        return 0
+
     rows = []
     with contextlib.ExitStack() as stack:
         if threadpool_limits is not None:
@@ -1398,7 +1480,7 @@ def main(argv=None):
     finished = {"t": time.perf_counter(), "load": loadavg()}
     N = cfg["states"]
     figs = {"bench_speed": fig_speed(out_dir / "figures" / "bench_speed.png", rows),
-            "bench_ratio": fig_ratio(out_dir / "figures" / "bench_ratio.png", rows, N),
+            "bench_ratio": fig_ratio(out_dir / "figures" / "bench_ratio.png", rows),
             "bench_work": fig_work(out_dir / "figures" / "bench_work.png", rows)}
     given = list(argv if argv is not None else sys.argv[1:])
     shown = ["reports/benchmarks.py"]

@@ -47,7 +47,7 @@ def test_quick_run_writes_the_report(tmp_path):
     cells = [c.strip() for c in speed[0].strip("|").split("|")]
     assert len(cells) == len(header.strip("|").split("|"))
     daqp_c = cells[header.strip("|").split("|").index(" DAQP C solve ")]
-    assert daqp_c.endswith("µs") and float(daqp_c.split()[0]) > 0
+    assert daqp_c.split()[1] == "µs" and float(daqp_c.split()[0]) > 0
     soundness = next(line for line in lines if line.startswith("| seed | 10 | certified |"))
     assert "**0** of" in soundness  # no state with a reported bound below its actual error
     for fig in ("bench_speed", "bench_ratio", "bench_work"):

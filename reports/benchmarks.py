@@ -854,7 +854,7 @@ def explain(r):
     need = target_of(r["name"])
     lines = []
     if r.get("whole_us") is None:
-        lines.append(f"the whole command failed on {N:.0e} states ({r.get('whole_error')}).")
+        lines.append(f"the whole command failed on {_n(N)} states ({r.get('whole_error')}).")
     else:
         lines.append(f"needs {need:g}x, has {ratio(r):.2f}x: the whole command takes {r['whole_us']:.3g} µs/state "
                      f"against DAQP's {d:.3g} µs, {r['whole_us'] * need / d:.2f} times the time it may take.")
@@ -863,7 +863,7 @@ def explain(r):
             fixed_us = st["seconds"] / N * 1e6
             var = max(r["whole_us"] - fixed_us, 0.0)
             lines.append(f"Its fixed start-up ({st['seconds']:.2f} s, see Start-up) is {fixed_us:.3g} µs/state at "
-                         f"{N:.0e} states, the rest {var:.3g} µs/state; the kernel alone takes "
+                         f"{_n(N)} states, the rest {var:.3g} µs/state; the kernel alone takes "
                          f"{r['kernel_1t_us']:.3g} µs/state on 1 thread.")
     p = r["units"]
     mult = 1 if r["gain_zero"] else 2
@@ -963,7 +963,7 @@ def fig_ratio(path, rows):
     kern = [r["daqp"]["solve_us"] / r["kernel_1t_us"] for r in built]
     counts = sorted({r["states"] for r in built})
     ax.barh(y - 0.18, whole, height=0.34, color="tab:green",
-            label=f"whole command ({', '.join(f'{c:.0e}' for c in counts)} states)")
+            label=f"whole command ({', '.join(f'{_n(c)}' for c in counts)} states)")
     ax.barh(y + 0.18, kern, height=0.34, color="yellowgreen", label="kernel, 1 thread")
     for yi, r in zip(y, built):
         ax.plot([target_of(r["name"])] * 2, [yi - 0.42, yi + 0.42], color="k", lw=1.5)
@@ -1031,6 +1031,15 @@ def fig_work(path, rows):
 # --------------------------------------------------------------------------
 # the report
 # --------------------------------------------------------------------------
+
+def _n(count):
+    """A count of states as people write it: 1e6, 2e4, 500."""
+    count = int(count)
+    if count < 1000:
+        return str(count)
+    mant, exp = f"{count:.0e}".split("e")
+    return f"{mant}e{int(exp)}" if float(f"{count:.0e}") == count else f"{count:,}".replace(",", " ")
+
 
 def _f(v, fmt=".3g", none="-"):
     if v is None:
@@ -1115,7 +1124,7 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append("")
     L.append("## What each figure includes\n")
     L.append(f"- **whole command**: `lurie-cert evaluate NET.npz --states X.npy --output U.npy --threads 1 --json` "
-             f"on {N:.0e} states per input-bounded problem ({cfg['states_constrained']:.0e} per state-constrained "
+             f"on {_n(N)} states per input-bounded problem ({_n(cfg['states_constrained'])} per state-constrained "
              f"one: issue 8 asks for 1e4, and their networks are slower), wall clock of the subprocess, best of {max(1, cfg['repeats'])}: Python start-up, "
              "imports (numpy and the package), loading the network file and re-verifying its certificate in "
              "numpy (LMI at the stored rate, depth bound, cache laws re-derived), reading X.npy, the kernel on 1 "
@@ -1124,9 +1133,9 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append("- **kernel**: `lurie_cert.fasteval.evaluate_batch(built, X, threads=1)` in-process on the same states "
              "(and `threads=None`: all usable cores), the network already loaded; early exit, verified polish "
              "and the active-set cache as in the file.")
-    L.append("- **start-up**: the whole command on 1 state (best of 3).")
+    L.append(f"- **start-up**: the whole command on 1 state (best of {max(1, cfg['repeats'])}).")
     L.append(f"- **DAQP C solve**: DAQP's own timer `info[\"solve_time\"]`, averaged over the first "
-             f"{cfg['solver_states']:.0e} of the same states (best of {max(1, cfg['repeats'])} passes, as for the "
+             f"{_n(cfg['solver_states'])} of the same states (best of {max(1, cfg['repeats'])} pass(es), as for the "
              "network), cold: `daqp.solve(2H, 2Fx, A, bupper, blower, sense)`, a new workspace per state. Input-bounded problems in the simple-bound form (A empty: the bounds "
              "are DAQP's simple bounds on the variables); state-constrained ones with the input bounds as simple "
              "bounds and the state rows as two-sided general rows. `solve_time` excludes DAQP's setup "
@@ -1146,13 +1155,13 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
              f"a timeout of {cfg['ppopt_timeout']:.0f} s; online, the sequential search over its regions "
              "vectorised in numpy over a batch of states (per state), and PPOPT's own `evaluate` (per call).")
     L.append(f"- **error**: max |u0 - u0*|_inf against the exact MPC (`lurie_cert.exact.solve_exact`, active set "
-             f"verified) on the first {cfg['exact_states']:.0e} states; **unsound**: states whose reported bound "
+             f"verified) on the first {_n(cfg['exact_states'])} states; **unsound**: states whose reported bound "
              "is below their actual error (must be 0).")
     L.append("")
 
     built = [r for r in rows if r["status"] == "built"]
-    L.append(f"## Speed per state ({N:.0e} states per input-bounded problem, {cfg['states_constrained']:.0e} per "
-             f"state-constrained one; solvers on the first {cfg['solver_states']:.0e})\n")
+    L.append(f"## Speed per state ({_n(N)} states per input-bounded problem, {_n(cfg['states_constrained'])} per "
+             f"state-constrained one; solvers on the first {_n(cfg['solver_states'])})\n")
     L.append("| problem | kind | whole command | kernel, 1 thread | kernel, all cores | DAQP C solve | "
              "DAQP Python call | OSQP, eps 1e-8 | explicit MPC | DAQP C / whole command | target |")
     L.append("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -1196,8 +1205,8 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
         depth = str(r["depth"]) if r["claim"] == "certified" else f"cap {r['depth']} (measured)"
         L.append(f"| {r['name']} | {r['units']} | {r['claim']} | {depth} | {r['layers_mean']:.2f} / "
                  f"{r['layers_max']} | {r['solves_mean']:.2f} | {100 * r['polished']:.2f}% | {r['cached_sets']} | "
-                 f"{r['uncertified']} of {r['states']:.0e} | {_f(r['err_max'], '.2g')} | {_f(r['bound_max'], '.2g')} | "
-                 f"**{r['unsound']}** of {r['exact_states']:.0e} | {_f(r['polished_rel_err_max'], '.2g')} | "
+                 f"{r['uncertified']} of {_n(r['states'])} | {_f(r['err_max'], '.2g')} | {_f(r['bound_max'], '.2g')} | "
+                 f"**{r['unsound']}** of {_n(r['exact_states'])} | {_f(r['polished_rel_err_max'], '.2g')} | "
                  f"{_f(r.get('whole_err_max'), '.2g')}{' (fallback exact)' if r['fallback'] else ''} | "
                  f"{r['build']['seconds']:.0f} s |")
     L.append("")
@@ -1235,14 +1244,14 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     if misses:
         L.append("")
     if N < 1_000_000:
-        L.append(f"(This run used {N:.0e} states per input-bounded problem, not the issue's 1e6: the fixed "
+        L.append(f"(This run used {_n(N)} states per input-bounded problem, not the issue's 1e6: the fixed "
                  f"start-up weighs {1_000_000 / N:.0f} times more per state here.)\n")
 
     sc = [r for r in built if r["kind"] == "state-constrained"]
     L.append("## Targets (issue 8, state-constrained problems)\n")
     L.append(f"On random feasible states of the box: at least 99% certified at tol 1e-6 within the cap, no state "
              f"with a reported bound below its actual error, and with `--fallback exact` every state correct to "
-             f"1e-9 (here on the exact subset of {cfg['exact_states']:.0e} states).\n")
+             f"1e-9 (here on the exact subset of {_n(cfg['exact_states'])} states).\n")
     if not sc:
         L.append("No state-constrained problem built in this run.\n")
     else:
@@ -1253,7 +1262,7 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
             share = 1 - r["uncertified"] / r["states"]
             we = r.get("whole_err_max")
             ok = share >= 0.99 and r["unsound"] == 0 and we is not None and we <= 1e-9
-            L.append(f"| {r['name']} | {100 * share:.3f}% ({r['uncertified']} of {r['states']:.0e} uncertified) | "
+            L.append(f"| {r['name']} | {100 * share:.3f}% ({r['uncertified']} of {_n(r['states'])} uncertified) | "
                      f"{r['unsound']} | {_f(r.get('err_max_uncertified'), '.2g')} | {_f(we, '.2g')} | "
                      f"{'met' if ok else '**missed**'} |")
         L.append("")
@@ -1294,7 +1303,7 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
             L.append(f"| {r['name']} | {p['error']} | | | | | | | {kern} |")
             continue
         L.append(f"| {r['name']} | solved ({p['algorithm']}) | {p['offline_s']:.1f} s | {p['regions']} | "
-                 f"{p['bytes'] / 1024:.0f} KiB | {p['locate_us']:.3g} µs ({p['locate_states']:.0e} states; "
+                 f"{p['bytes'] / 1024:.0f} KiB | {p['locate_us']:.3g} µs ({_n(p['locate_states'])} states; "
                  f"{p['unlocated']} in no region) | {p['evaluate_us']:.3g} µs ({p['evaluate_states']} states) | "
                  f"{p['locate_err']:.2g} / {p['evaluate_err']:.2g} | {kern} |")
     L.append("")

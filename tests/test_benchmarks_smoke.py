@@ -50,6 +50,15 @@ def test_quick_run_writes_the_report(tmp_path):
     assert daqp_c.split()[1] == "µs" and float(daqp_c.split()[0]) > 0
     soundness = next(line for line in lines if line.startswith("| seed | 10 | certified |"))
     assert "**0** of" in soundness  # no state with a reported bound below its actual error
+    width = None  # every row of every table has its header's number of cells
+    for line in lines:
+        if not line.startswith("|"):
+            width = None
+            continue
+        cells = len(line.strip().strip("|").split("|"))
+        if width is None:
+            width = cells
+        assert cells == width, line
     for fig in ("bench_speed", "bench_ratio", "bench_work"):
         assert (tmp_path / "figures" / f"{fig}.png").stat().st_size > 0
 

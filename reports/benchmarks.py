@@ -73,16 +73,21 @@ from lurie_cert.suite import load_suite_problem, suite_paths  # noqa: E402
 TOL = 1e-6
 OSQP_EPS = 1e-8
 DAQP_INF = 1e30  # DAQP's infinity (DAQP_INF in its constants.h)
-# Issue 14's targets for the whole command on 1e6 states against DAQP's C solve time.
-TARGET = {"seed": 5.0}
+# Issue 14's targets for the whole command on 1e6 states against DAQP's C solve time, as the largest
+# allowed time ratio whole command / DAQP C solve (the seed: at least 5x faster).
+TARGET = {"seed": 0.2}
 TARGET_DEFAULT = 1.0
 
-FULL = {"states": 1_000_000, "states_constrained": 100_000, "solver_states": 20_000, "exact_states": 10_000, "repeats": 3,
-        "ppopt_timeout": 600.0, "ppopt_eval": 2000, "c_seconds": 5.0, "build_samples": None,
-        "osqp_budget": 120.0}
+# state_budget_s: a problem whose kernel would take longer than this on 1 thread for its count of states
+# runs on the largest power of ten of states that fits (at least 1e4), labelled in the report.
+FULL = {"states": 1_000_000, "states_constrained": 100_000, "solver_states": 10_000, "exact_states": 10_000, "repeats": 3,
+        "ppopt_timeout": 600.0, "ppopt_eval": 500, "c_seconds": 3.0, "build_samples": None,
+        "osqp_budget": 15.0, "state_budget_s": 40.0}
 QUICK = {"states": 20_000, "states_constrained": 20_000, "solver_states": 500, "exact_states": 500, "repeats": 1,
          "ppopt_timeout": 60.0, "ppopt_eval": 200, "c_seconds": 0.5, "build_samples": 200,
-        "osqp_budget": 10.0}
+         "osqp_budget": 10.0, "state_budget_s": float("inf")}
+MIN_STATES = 10_000
+SEED = 20261216  # of the uniform states (the same array for every method)
 QUICK_PROBLEMS = ("seed", "double_integrator", "double_integrator_state")
 
 THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
@@ -127,6 +132,14 @@ def machine_info():
     return {"cpu": cpu, "logical_cores": os.cpu_count(), "usable_cores": usable,
             "python": platform.python_version(), "numpy": np.__version__, "blas": blas, "cc": ccv,
             "versions": versions, "kernel": kernel_status()}
+
+
+def uptime():
+    """``uptime``'s line (load averages over 1, 5, 15 min), or the load averages alone."""
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return f"load average {loadavg()}"
 
 
 def loadavg():
@@ -269,7 +282,9 @@ def whole_command(net_path, x_path, u_path, *, repeats, fallback, pin):
     if fallback:
         cmd += ["--fallback", "exact"]
     best, data, cpu = np.inf, None, np.inf
-    for _ in range(max(1, repeats)):
+    for rep in range(max(1, repeats)):
+        if rep and best > 30:  # a pass of more than 30 s is its own average: one is enough
+            break
         r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
         proc = subprocess.run(pin.prefix() + cmd, capture_output=True, text=True, env=sub_env())
@@ -359,6 +374,46 @@ def startup(net_path, x1_path, u1_path, *, repeats, fallback, pin, X):
             "json": data, "crash": crash}
 
 
+def states_for(built, X, N, cfg, *, pin, log, name):
+    """The count of states to run: N, or the largest power of ten (>= MIN_STATES) whose kernel pass fits the budget.
+
+    The estimate is the kernel on 1 thread over the first 2e4 states (or N).
+    """
+    budget = cfg.get("state_budget_s", float("inf"))
+    if not np.isfinite(budget):
+        return N
+    k = min(N, 20_000)
+    evaluate_batch(built, X[: min(1000, k)], threads=1)  # load the compiled kernel first
+    with pin:
+        t = time.perf_counter()
+        evaluate_batch(built, X[:k], threads=1)
+        per = (time.perf_counter() - t) / k
+    if per * N <= budget:
+        return N
+    count = N
+    while count > MIN_STATES and per * count > budget:
+        count //= 10
+    count = max(count, min(N, MIN_STATES))
+    log(f"[{name}] kernel {per * 1e6:.3g} µs/state: {count} states instead of {N} (budget {budget:.0f} s a pass)")
+    return count
+
+
+def layer_cost(built, X, *, pin, seconds=3.0):
+    """Per state, the time of one layer: the kernel at fixed depth without polish, divided by the depth.
+
+    Beside the early-exit kernel time, ``layers_mean * layer_us`` is the time its layers take; the rest
+    is the polish (active-set solves, cache look-ups, KKT checks) and per-state overhead.
+    """
+    with pin:
+        k = min(200, X.shape[0])
+        t = time.perf_counter()
+        evaluate_batch(built, X[:k], threads=1, early_exit=False)
+        per = (time.perf_counter() - t) / k
+        k = int(np.clip(seconds / max(per, 1e-9), k, min(50_000, X.shape[0])))
+        t, _ = best_of(lambda: evaluate_batch(built, X[:k], threads=1, early_exit=False), 2)
+    return t / k / max(1, built.depth) * 1e6, k
+
+
 def kernel_times(built, X, *, repeats, pin):
     """In-process kernel, 1 thread (optionally pinned) and all usable cores; repeats shrink if slow."""
     evaluate_batch(built, X[: min(1000, X.shape[0])], threads=1)  # load the compiled kernel first
@@ -425,7 +480,15 @@ def solver_form(qp):
 
 
 def daqp_times(qp, form, X, exact_u, *, pin, repeats=1):
-    """DAQP, cold: a new ``daqp.solve`` per state; its own solve/setup timers and the Python call."""
+    """DAQP: its own solve/setup timers and the Python call; cold, and warm started two ways.
+
+    *cold*: a new ``daqp.solve`` per state, no start.  *warm, previous state*:
+    ``dual_start`` = the multipliers of the previous state of the list (what a
+    controller carries from one sampling instant to the next; the states here
+    are independent draws, so the start is an unrelated state's active set).
+    *warm, own active set*: ``dual_start`` = this state's optimal multipliers
+    from the cold pass, DAQP's best case (a perfect active-set predictor).
+    """
     try:
         import daqp
     except ImportError as exc:
@@ -441,35 +504,50 @@ def daqp_times(qp, form, X, exact_u, *, pin, repeats=1):
     bl = np.hstack([np.broadcast_to(fin(form["lb"]), (X.shape[0], qp.nu)), fin(X @ form["Lx"].T + form["l0"])])
     bu, bl = np.ascontiguousarray(bu), np.ascontiguousarray(bl)
     sense = np.zeros(qp.nu + k, dtype=c_int)
-    m = qp.m
-    U = np.empty((X.shape[0], m))
-    solve_t = np.empty(X.shape[0])
-    setup_t = np.empty(X.shape[0])
-    flags = np.empty(X.shape[0], dtype=int)
-    iters = np.empty(X.shape[0], dtype=int)
-    best_solve, best_setup, best_wall = np.inf, np.inf, np.inf
-    medians = []
-    with pin:
-        for _ in range(max(1, repeats)):  # passes over the same states; each solve cold
-            t = time.perf_counter()
-            for i in range(X.shape[0]):
+    m, count = qp.m, X.shape[0]
+    lams = [None] * count
+
+    def run(start):
+        """One pass over the states; ``start(i)`` is the dual start of state i (None: cold)."""
+        U = np.empty((count, m))
+        solve_t, setup_t = np.empty(count), np.empty(count)
+        flags, iters = np.empty(count, dtype=int), np.empty(count, dtype=int)
+        t = time.perf_counter()
+        for i in range(count):
+            d0 = start(i)
+            if d0 is None:
                 xs, _, flag, info = daqp.solve(H2, Fx2[i], A, bu[i], bl[i], sense)
-                U[i] = xs[:m]
-                solve_t[i] = info["solve_time"]
-                setup_t[i] = info["setup_time"]
-                flags[i] = flag
-                iters[i] = info["iterations"]
-            best_wall = min(best_wall, time.perf_counter() - t)
-            best_solve = min(best_solve, solve_t.mean())
-            best_setup = min(best_setup, setup_t.mean())
-            medians.append(np.median(solve_t))
-    ne = min(exact_u.shape[0], X.shape[0])
-    return {"states": int(X.shape[0]), "passes": max(1, repeats), "solve_us": float(best_solve * 1e6),
-            "solve_us_median": float(min(medians) * 1e6),
-            "setup_us": float(best_setup * 1e6), "python_us": float(best_wall / X.shape[0] * 1e6),
-            "iterations_mean": float(iters.mean()), "not_optimal": int(np.count_nonzero(flags != 1)),
-            "err": float(np.abs(U[:ne] - exact_u[:ne]).max()), "form": "simple bounds only (A empty)"
-            if k == 0 else f"simple bounds on the {qp.nu} inputs + {k} two-sided general rows"}
+            else:
+                xs, _, flag, info = daqp.solve(H2, Fx2[i], A, bu[i], bl[i], sense, dual_start=d0)
+            U[i] = xs[:m]
+            solve_t[i], setup_t[i] = info["solve_time"], info["setup_time"]
+            flags[i], iters[i] = flag, info["iterations"]
+            lams[i] = info["lam"]
+        wall = time.perf_counter() - t
+        return {"wall": wall, "solve": solve_t, "setup": setup_t, "flags": flags, "iters": iters, "U": U}
+
+    def best(start, passes):
+        runs = [run(start) for _ in range(max(1, passes))]
+        r = min(runs, key=lambda z: z["solve"].mean())
+        ne = min(exact_u.shape[0], count)
+        return {"solve_us": float(r["solve"].mean() * 1e6),
+                "solve_us_median": float(min(np.median(z["solve"]) for z in runs) * 1e6),
+                "setup_us": float(min(z["setup"].mean() for z in runs) * 1e6),
+                "python_us": float(min(z["wall"] for z in runs) / count * 1e6),
+                "iterations_mean": float(r["iters"].mean()), "not_optimal": int(np.count_nonzero(r["flags"] != 1)),
+                "err": float(np.abs(r["U"][:ne] - exact_u[:ne]).max())}
+
+    with pin:
+        cold = best(lambda i: None, repeats)  # passes over the same states; each solve cold
+        own = [np.array(v) for v in lams]  # the optimal multipliers of the last cold pass
+        warm_prev = best(lambda i: lams[i - 1] if i else None, repeats)
+        warm_own = best(lambda i: own[i], repeats)
+    out = {"states": int(count), "passes": max(1, repeats), **cold,
+           "warm_prev": warm_prev, "warm_own": warm_own,
+           "warm_prev_us": warm_prev["solve_us"], "warm_own_us": warm_own["solve_us"],
+           "form": "simple bounds only (A empty)" if k == 0 else
+           f"simple bounds on the {qp.nu} inputs + {k} two-sided general rows"}
+    return out
 
 
 def osqp_times(qp, form, X, exact_u, *, pin, repeats=1, budget_s=np.inf):
@@ -558,8 +636,13 @@ np.savez(sys.argv[2], **out)
 """
 
 
-def ppopt_run(qp, meta, X_eval, X_locate, exact_eval, exact_locate, *, timeout, algorithm="graph"):
-    """Explicit MPC with PPOPT, offline and online, in a subprocess with a timeout."""
+def ppopt_run(qp, meta, X_eval, X_locate, exact_eval, exact_locate, *, timeout, algorithm="graph", cache=None):
+    """Explicit MPC with PPOPT, offline and online, in a subprocess with a timeout.
+
+    ``cache``: a path prefix (in ``--build-dir``) where the offline result (regions, or the timeout) is kept
+    and reused while the problem, PPOPT's version, the timeout and the states are unchanged; the numpy
+    point location is timed in every run.
+    """
     try:
         import ppopt  # noqa: F401
     except ImportError as exc:
@@ -575,20 +658,44 @@ def ppopt_run(qp, meta, X_eval, X_locate, exact_eval, exact_locate, *, timeout, 
         inp, out, src = Path(tmp) / "in.npz", Path(tmp) / "out.npz", Path(tmp) / "run.py"
         np.savez(inp, G=G[rows], w=w[rows], S=S[rows], H=np.asarray(qp.H), F=np.asarray(qp.F), At=At, bt=bt,
                  m=qp.m, X=X_eval)
-        src.write_text(_PPOPT)
-        t = time.perf_counter()
-        try:
-            proc = subprocess.run([sys.executable, str(src), str(inp), str(out), algorithm], capture_output=True,
-                                  text=True, timeout=timeout, env=sub_env())
-        except subprocess.TimeoutExpired:
-            return {"error": f"did not finish within {timeout:.0f} s", "timeout": True}
-        wall = time.perf_counter() - t
-        if proc.returncode != 0:
-            last = proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "no message"
-            return {"error": f"PPOPT failed: {last[:200]}"}
+        side = None
+        if cache is not None:
+            import hashlib
+            from importlib.metadata import version
+
+            key = hashlib.sha256(inp.read_bytes() + repr((version("ppopt"), timeout, algorithm)).encode())
+            key = key.hexdigest()[:16]
+            side, out = Path(f"{cache}.ppopt.json"), Path(f"{cache}.ppopt.npz")
+            old = json.loads(side.read_text()) if side.exists() else {}
+            if old.get("key") != key or (not old.get("error") and not out.exists()):
+                side.unlink(missing_ok=True)
+                out.unlink(missing_ok=True)
+                old = {}
+        if side is not None and old:
+            if old.get("error"):
+                return {**old["result"], "reused": True}
+            wall, reused = old["wall"], True
+        else:
+            src.write_text(_PPOPT)
+            t = time.perf_counter()
+            try:
+                proc = subprocess.run([sys.executable, str(src), str(inp), str(out), algorithm],
+                                      capture_output=True, text=True, timeout=timeout, env=sub_env())
+                wall = time.perf_counter() - t
+                failed = None if proc.returncode == 0 else {"error": "PPOPT failed: " + (
+                    proc.stderr.strip().splitlines()[-1][:200] if proc.stderr.strip() else "no message")}
+            except subprocess.TimeoutExpired:
+                failed = {"error": f"did not finish within {timeout:.0f} s", "timeout": True}
+            if side is not None:
+                side.write_text(json.dumps({"key": key, "error": failed is not None, "result": failed,
+                                            "wall": None if failed else wall}))
+            if failed:
+                return failed
+            reused = False
         z = np.load(out)
         k = int(z["regions"])
         res = {"algorithm": algorithm, "offline_s": float(z["offline"]), "wall_s": wall, "regions": k,
+               "reused": reused,
                "evaluate_us": float(z["per"]) * 1e6, "evaluate_states": int(X_eval.shape[0]),
                "evaluate_err": float(np.abs(z["U"] - exact_eval).max()) if k else float("nan")}
         regs = [(z[f"RE{i}"], z[f"Rf{i}"], z[f"LA{i}"], z[f"Lb{i}"]) for i in range(k)]
@@ -729,7 +836,7 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     # the first rows of one uniform draw: the same states for every method (a smaller draw with the
     # same seed gives the same first rows, so problems that do not build need not draw all N)
     lo, hi = np.asarray(meta["state_box_lo"]), np.asarray(meta["state_box_hi"])
-    X = np.random.default_rng(20261216).uniform(lo, hi, size=(N if b["ok"] else max(ns, ne, kl), problem.n))
+    X = np.random.default_rng(SEED).uniform(lo, hi, size=(N if b["ok"] else max(ns, ne, kl), problem.n))
 
     log(f"[{name}] exact MPC on {ne} states")
     ex = solve_exact(qp, X[:ne])
@@ -739,6 +846,10 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     row["exact_states"] = ne
 
     if b["ok"]:
+        N = states_for(load_network(net_path), X, N, cfg, pin=pin, log=log, name=name)
+        X = X[:N]  # the first rows: still the same states for every method
+        row["states"] = N
+        row["states_asked"] = cfg["states"] if meta["kind"] == "input-bounded" else cfg["states_constrained"]
         _bench_network(row, net_path, X, exact_u, feasible, cfg, d, pin=pin, log=log)
 
     form = solver_form(qp)
@@ -754,7 +865,9 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     else:
         log(f"[{name}] PPOPT (timeout {cfg['ppopt_timeout']:.0f} s)")
         k = min(cfg["ppopt_eval"], ne)
-        row["ppopt"] = ppopt_run(qp, meta, X[:k], X[:kl], exact_u[:k], exact_u, timeout=cfg["ppopt_timeout"])
+        bd = cfg.get("build_dir")
+        row["ppopt"] = ppopt_run(qp, meta, X[:k], X[:kl], exact_u[:k], exact_u, timeout=cfg["ppopt_timeout"],
+                                 cache=None if bd is None else bd / name)
 
     if b["ok"]:
         if not c_export:
@@ -794,6 +907,13 @@ def _bench_network(row, net_path, X, exact_u, feasible, cfg, d, *, pin, log):
     row["layers_max"] = int(res.layers.max())
     row["solves_mean"] = float(res.solves.mean())
     row["polished"] = float(res.polished.mean())
+    first = int(built.polish.first)
+    pol_all = res.polished
+    # polished at the first polish layer with one solve: the cached region (or the first active-set
+    # step) certified at the first try
+    row["first_exit"] = (float(np.mean((res.layers[pol_all] == first) & (res.solves[pol_all] == 1)))
+                         if pol_all.any() else None)
+    row["solves_max"] = int(res.solves.max())
     row["uncertified"] = int(np.count_nonzero(res.uncertified(built.tol)))
     row["outside"] = int(np.count_nonzero(~res.inside))
     row["backend"] = res.backend
@@ -810,6 +930,17 @@ def _bench_network(row, net_path, X, exact_u, feasible, cfg, d, *, pin, log):
     row["polished_rel_err_max"] = float(rel[pol].max()) if pol.any() else None
     U_kernel = res.U
     del res
+    log(f"[{name}] cost of one layer (fixed depth, no polish)")
+    row["layer_us"], row["layer_states"] = layer_cost(built, X, pin=pin)
+    if built.cache is not None:
+        # the same kernel without the active-set cache, on a subset: what the cache saves
+        import dataclasses
+
+        k = int(np.clip(3.0 / max(5 * row["kernel_1t_us"] * 1e-6, 1e-9), 1000, min(20_000, N)))
+        with pin:
+            t, r0 = best_of(lambda: evaluate_batch(dataclasses.replace(built, cache=None), X[:k], threads=1), 1)
+        row["nocache"] = {"states": k, "us": t / k * 1e6, "layers_mean": float(r0.layers.mean()),
+                          "solves_mean": float(r0.solves.mean()), "polished": float(r0.polished.mean())}
 
     log(f"[{name}] whole command on {N} states")
     try:
@@ -840,53 +971,59 @@ def target_of(name):
     return TARGET.get(name, TARGET_DEFAULT)
 
 
-def ratio(r):
+def ratio(r, key="whole_us"):
+    """Time ratio network / DAQP's C solve (cold), per state: below 1 the network is faster."""
     d = r.get("daqp", {})
-    if "solve_us" not in d or not r.get("whole_us"):
+    if "solve_us" not in d or not r.get(key):
         return None
-    return d["solve_us"] / r["whole_us"]
+    return r[key] / d["solve_us"]
+
+
+def missed(r):
+    q, tgt = ratio(r), target_of(r["name"])
+    return r["kind"] == "input-bounded" and q is not None and q > tgt
 
 
 def explain(r):
-    """Why the network misses DAQP's C solve time (generated from the measured figures)."""
+    """Why the whole command misses its target against DAQP's C solve (generated from the measured figures)."""
     N = r["states"]
     d = r["daqp"]["solve_us"]
-    need = target_of(r["name"])
+    tgt = target_of(r["name"])
     lines = []
     if r.get("whole_us") is None:
-        lines.append(f"the whole command failed on {_n(N)} states ({r.get('whole_error')}).")
-    else:
-        lines.append(f"needs {need:g}x, has {ratio(r):.2f}x: the whole command takes {r['whole_us']:.3g} µs/state "
-                     f"against DAQP's {d:.3g} µs, {r['whole_us'] * need / d:.2f} times the time it may take.")
-        st = r["startup"]
-        if "seconds" in st:
-            fixed_us = st["seconds"] / N * 1e6
-            var = max(r["whole_us"] - fixed_us, 0.0)
-            lines.append(f"Its fixed start-up ({st['seconds']:.2f} s, see Start-up) is {fixed_us:.3g} µs/state at "
-                         f"{_n(N)} states, the rest {var:.3g} µs/state; the kernel alone takes "
-                         f"{r['kernel_1t_us']:.3g} µs/state on 1 thread.")
+        return f"the whole command failed on {_n(N)} states ({r.get('whole_error')})."
+    q = ratio(r)
+    lines.append(f"whole command / DAQP = {q:.2f} against a target of at most {tgt:g}: missed by a factor "
+                 f"{q / tgt:.2f} ({r['whole_us']:.3g} µs/state against DAQP's {d:.3g} µs, on {_n(N)} states"
+                 f"{'' if N >= 1_000_000 else ', not 1e6: see the state counts'}).")
+    st = r.get("startup", {})
+    fixed_us = st["seconds"] / N * 1e6 if "seconds" in st else None
+    if fixed_us is not None:
+        lines.append(f"Of the {r['whole_us']:.3g} µs, the command's fixed start-up ({st['seconds']:.2f} s on one "
+                     f"state) is {fixed_us:.3g} µs/state at {_n(N)} states; the kernel alone takes "
+                     f"{r['kernel_1t_us']:.3g} µs/state (kernel / DAQP = {ratio(r, 'kernel_1t_us'):.2f}).")
     p = r["units"]
-    mult = 1 if r["gain_zero"] else 2
-    layer_madds = mult * p * p
-    first = r["polish"]["first"]
-    form = "K != 0: v K' and sigma(v) ((I-K) D)'" if mult == 2 else "K = 0: sigma(v) D'"
-    lines.append(f"The kernel's work: {r['layers_mean']:.2f} layers per state on average (max {r['layers_max']}, "
-                 f"certified depth {r['depth']}) of {p} units at {layer_madds} multiply-adds each ({form}), "
-                 f"{r['layers_mean'] * layer_madds:.3g} multiply-adds per state, plus {r['solves_mean']:.2f} "
-                 f"active-set solves (polish first at layer {first}, then every {r['polish']['every']}, "
-                 f"{r['polish']['steps']} active-set steps; {r['cached_sets']} cached active sets); "
-                 f"{100 * r['polished']:.1f}% polished.")
-    if first > 1:
-        chosen = r["build"]["json"].get("chosen", {})
-        lines.append(f"Build chose the schedule that first polishes at layer {first} as the least work in its cost "
-                     f"model ({chosen.get('work', float('nan')):.3g} multiply-adds per state on its samples), so "
-                     f"every state pays {first} dense layers before its first solve.")
-    if r["kernel_1t_us"] * need > d:
-        lines.append(f"So the kernel itself misses, before any start-up cost: it takes "
-                     f"{r['kernel_1t_us'] * need / d:.2f} times the time it may; DAQP needs "
-                     f"{r['daqp']['iterations_mean']:.2f} active-set iterations per state on {r['nu']} variables.")
+    layer_part = r["layers_mean"] * r["layer_us"] if r.get("layer_us") else None
+    lines.append(f"The kernel runs {r['layers_mean']:.2f} layers per state on average (max {r['layers_max']}, "
+                 f"{'certified depth' if r['claim'] == 'certified' else 'measured cap'} {r['depth']}) of {p} units, "
+                 f"{r['solves_mean']:.2f} active-set solves per state (polish first at layer "
+                 f"{r['polish']['first']}, then every {r['polish']['every']}; {r['cached_sets']} cached active sets), "
+                 f"{100 * r['polished']:.1f}% of the states polished"
+                 + (f", {100 * r['first_exit']:.1f}% of them done at the first polish layer" if r.get("first_exit")
+                    is not None else "") + ".")
+    if layer_part is not None:
+        rest = r["kernel_1t_us"] - layer_part
+        share = layer_part / r["kernel_1t_us"]
+        lines.append(f"One layer costs {r['layer_us']:.3g} µs/state (fixed depth, no polish), so the layers take "
+                     f"about {layer_part:.3g} µs/state ({100 * share:.0f}% of the kernel) and the polish "
+                     f"(solves, cache look-up, KKT checks) and per-state overhead the other "
+                     f"{max(rest, 0):.3g} µs: {'the layers' if share >= 0.5 else 'the polish'} dominate.")
+    if fixed_us is not None and r["kernel_1t_us"] <= tgt * d:
+        lines.append("The kernel alone meets the target: what misses is the command's fixed start-up and I/O.")
     else:
-        lines.append("The kernel alone meets the target: what misses is the command's fixed start-up.")
+        lines.append(f"The kernel alone misses too: it takes {ratio(r, 'kernel_1t_us') / tgt:.2f} times the allowed "
+                     f"time; DAQP needs {r['daqp']['iterations_mean']:.2f} active-set iterations per state on "
+                     f"{r['nu']} variables.")
     return " ".join(lines)
 
 
@@ -897,7 +1034,8 @@ def explain(r):
 METHODS = (("whole command (1 thread)", "whole_us", "tab:green"),
            ("kernel, 1 thread", "kernel_1t_us", "yellowgreen"),
            ("kernel, all cores", "kernel_all_us", "darkseagreen"),
-           ("DAQP C solve (own timer)", ("daqp", "solve_us"), "tab:blue"),
+           ("DAQP C solve (own timer), cold", ("daqp", "solve_us"), "tab:blue"),
+           ("DAQP C solve, warm (own active set)", ("daqp", "warm_own_us"), "cornflowerblue"),
            ("DAQP Python call", ("daqp", "python_us"), "lightsteelblue"),
            ("OSQP (own timer, eps 1e-8)", ("osqp", "own_us"), "tab:orange"),
            ("explicit MPC (PPOPT regions, numpy search)", ("ppopt", "locate_us"), "tab:purple"))
@@ -957,34 +1095,37 @@ def fig_ratio(path, rows):
     built = [r for r in rows if r["status"] == "built" and "solve_us" in r.get("daqp", {})]
     if not built:
         return False
-    fig, ax = plt.subplots(figsize=(7.5, 0.5 * len(built) + 2.0))
+    fig, ax = plt.subplots(figsize=(8, 0.55 * len(built) + 2.2))
     y = np.arange(len(built))
     whole = [ratio(r) or np.nan for r in built]
-    kern = [r["daqp"]["solve_us"] / r["kernel_1t_us"] for r in built]
-    counts = sorted({r["states"] for r in built})
-    ax.barh(y - 0.18, whole, height=0.34, color="tab:green",
-            label=f"whole command ({', '.join(f'{_n(c)}' for c in counts)} states)")
+    kern = [ratio(r, "kernel_1t_us") or np.nan for r in built]
+    ax.barh(y - 0.18, whole, height=0.34, color="tab:green", label="whole command (start-up included)")
     ax.barh(y + 0.18, kern, height=0.34, color="yellowgreen", label="kernel, 1 thread")
     for yi, r in zip(y, built):
-        ax.plot([target_of(r["name"])] * 2, [yi - 0.42, yi + 0.42], color="k", lw=1.5)
+        if r["kind"] == "input-bounded":
+            ax.plot([target_of(r["name"])] * 2, [yi - 0.42, yi + 0.42], color="k", lw=1.5)
     for yi, v in zip(y, whole):
         if np.isfinite(v):
-            ax.text(v * 1.08, yi - 0.18, f"{v:.2g}x", va="center", fontsize=7)
+            ax.text(v * 1.08, yi - 0.18, f"{v:.2g}", va="center", fontsize=7)
         else:
             ax.text(0.6, yi - 0.18, "whole command failed", va="center", fontsize=7, color="red")
     for yi, v in zip(y, kern):
-        ax.text(v * 1.08, yi + 0.18, f"{v:.2g}x", va="center", fontsize=7)
+        if np.isfinite(v):
+            ax.text(v * 1.08, yi + 0.18, f"{v:.2g}", va="center", fontsize=7)
     ax.set_yticks(y)
-    ax.set_yticklabels([r["name"] for r in built], fontsize=8)
+    ax.set_yticklabels([f"{r['name']} ({_n(r['states'])} states)" + ("" if r["kind"] == "input-bounded"
+                                                                      else "\nstate-constrained")
+                        for r in built], fontsize=8)
     ax.invert_yaxis()
     ax.set_xscale("log")
     ax.axvline(1, color="gray", lw=0.6, ls=":")
-    ax.set_xlabel("DAQP C solve time / network time per state (> 1: the network is faster); "
-                  "black: issue 14's target", fontsize=8)
-    ax.set_title("Speed-up against DAQP's own solve time, 1 core each", fontsize=9, pad=24)
+    ax.set_xlabel("network time / DAQP C solve time per state (< 1: the network is faster); "
+                  "black: issue 14's target (input-bounded)", fontsize=8)
+    ax.set_title("Time against DAQP's own solve timer (cold, simple bounds), 1 core each, same states",
+                 fontsize=9, pad=24)
     ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=2, frameon=False)
-    vals = [v for v in whole + kern if np.isfinite(v)]
-    ax.set_xlim(min(vals + [0.5]) / 2, max(vals + [6]) * 4)
+    vals = [v for v in whole + kern if np.isfinite(v)] + [0.2, 1.0]
+    ax.set_xlim(min(vals) / 3, max(vals) * 5)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
@@ -1099,6 +1240,92 @@ def failures(rows):
     return out
 
 
+def headline(L, rows, cfg, args, started, finished):
+    """The issue's comparison first: per problem, whole command and kernel over DAQP's C solve, 1 core each."""
+    built = [r for r in rows if r["status"] == "built" and "solve_us" in r.get("daqp", {})]
+    L.append("## Headline: the network against DAQP's own C solve time, 1 core each, same states, same run\n")
+    L.append("Time ratios per state, **network / DAQP C solve** (below 1: the network is faster). *whole command*: "
+             "`lurie-cert evaluate NET.npz --states X.npy --output U.npy --threads 1 --json` as a subprocess, "
+             "start-up included; *kernel*: `evaluate_batch(built, X, threads=1)` in-process; *DAQP*: its own "
+             "timer `info[\"solve_time\"]` (setup excluded), simple-bound form on input-bounded problems, cold "
+             "(no start), on the first " + _n(cfg["solver_states"]) + " of the same states; *DAQP warm*: "
+             "`dual_start` = the previous state's multipliers, and = the state's own optimal multipliers "
+             "(DAQP's best case: a perfect active-set guess). 1 core each: every process is single-threaded "
+             "(`--threads 1` / `threads=1`; BLAS limited to 1 thread by threadpoolctl in this process and "
+             "OPENBLAS/OMP/MKL_NUM_THREADS=1 in every subprocess; DAQP and OSQP are single-threaded)"
+             + (f", and pinned to CPU {args.pin} with `taskset -c {args.pin}` / `sched_setaffinity`."
+                if args.pin is not None else "; not pinned to a CPU (`--pin CPU` does), so the OS may move a "
+                "process between the 2 cores, never run it on both.")
+             + f" Machine load (`uptime`) at the start: `{started['uptime']}`; at the end: "
+               f"`{finished['uptime']}`.\n")
+    L.append("| problem | kind | states | whole command | kernel, 1 thread | DAQP C solve, cold | DAQP warm: "
+             "previous state / own active set | **whole / DAQP** | **kernel / DAQP** | kernel / DAQP warm (own "
+             "set) | target whole / DAQP | verdict |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in built:
+        d = r["daqp"]
+        q, qk = ratio(r), ratio(r, "kernel_1t_us")
+        wo = d.get("warm_own", {}).get("solve_us")
+        wp = d.get("warm_prev", {}).get("solve_us")
+        tgt = target_of(r["name"]) if r["kind"] == "input-bounded" else None
+        if tgt is None:
+            verdict = "no target (state-constrained)"
+        elif q is None:
+            verdict = "**whole command failed**"
+        elif q <= tgt:
+            verdict = f"met ({tgt / q:.2f}x margin)"
+        else:
+            verdict = f"**missed by {q / tgt:.2f}x**"
+        asked = r.get("states_asked", r["states"])
+        states = _n(r["states"]) + ("" if r["states"] >= asked else f" (of {_n(asked)}: time budget)")
+        whole = f"{r['whole_us']:.3g} µs" if r.get("whole_us") else "failed"
+        L.append(f"| {r['name']} | {r['kind']} | {states} | {whole} | {r['kernel_1t_us']:.3g} µs | "
+                 f"{d['solve_us']:.3g} µs | {_f(wp)} / {_f(wo)} µs | **{_f(q, '.2f')}** | **{_f(qk, '.2f')}** | "
+                 f"{_f(r['kernel_1t_us'] / wo if wo else None, '.2f')} | "
+                 f"{'<= ' + format(tgt, 'g') if tgt else '-'} | {verdict} |")
+    L.append("")
+    small = [r for r in built if r["states"] < r.get("states_asked", r["states"])]
+    if small:
+        L.append(f"States: the issue asks for 1e6 per input-bounded problem. A problem whose 1-thread kernel "
+                 f"would take more than {cfg['state_budget_s']:.0f} s per pass on that count (estimated on 2e4 "
+                 f"states) ran on the largest power of ten that fits, at least {_n(MIN_STATES)}: "
+                 + ", ".join(f"`{r['name']}` {_n(r['states'])}" for r in small)
+                 + ". On fewer states the command's fixed start-up weighs more per state: the kernel ratio is "
+                   "the one that does not depend on the count. `--state-budget inf` runs every problem on its "
+                   "full count.\n")
+    ib = [r for r in built if r["kind"] == "input-bounded"]
+    miss = [r for r in ib if missed(r)]
+    if ib:
+        L.append("### Where the target is missed, by how much and why\n")
+        if not miss:
+            L.append("Met on every input-bounded problem run here.\n")
+        for r in miss:
+            L.append(f"- **{r['name']}**: {explain(r)}")
+        if miss:
+            L.append("")
+    L.append("What the kernel's time is made of, per problem (all measured in this run, 1 thread):\n")
+    L.append("| problem | units | layers mean / max | one layer | layers' share of the kernel | solves per state "
+             "(mean / max) | polished | polished at the first try | cached sets | kernel without the cache "
+             "(layers, solves) |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|")
+    for r in built:
+        lu = r.get("layer_us")
+        share = _f(100 * r["layers_mean"] * lu / r["kernel_1t_us"], ".0f") + "%" if lu else "-"
+        nc = r.get("nocache")
+        ncs = (f"{nc['us']:.3g} µs ({nc['layers_mean']:.2f}, {nc['solves_mean']:.2f}; {_n(nc['states'])} states)"
+               if nc else "no cache")
+        L.append(f"| {r['name']} | {r['units']} | {r['layers_mean']:.2f} / {r['layers_max']} | {_f(lu)} µs | "
+                 f"{share} | {r['solves_mean']:.2f} / {r.get('solves_max', '-')} | {100 * r['polished']:.2f}% | "
+                 f"{_f(100 * r['first_exit'] if r.get('first_exit') is not None else None, '.1f')}% | "
+                 f"{r['cached_sets']} | {ncs} |")
+    L.append("")
+    L.append("*one layer*: the kernel at fixed depth without polish on a subset, per state and layer; *layers' "
+             "share*: layers mean x one layer / kernel time (the rest is the polish: cache look-up, active-set "
+             "solves, KKT certificate, and per-state overhead); *polished at the first try*: of the polished "
+             "states, those certified at the first polish layer with one solve (the cached region or the first "
+             "active-set step).\n")
+
+
 def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdline):
     N = cfg["states"]
     L = []
@@ -1106,6 +1333,7 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append(f"Generated by `{cmdline}` (do not edit by hand); "
              f"started {started['time']}, took {(finished['t'] - started['t']) / 60:.1f} min. "
              "The SDP cost of certificates is in [bench_sdp.md](bench_sdp.md).\n")
+    headline(L, rows, cfg, args, started, finished)
     L.append("## Machine\n")
     L.append(f"- CPU: {mach['cpu']}; {mach['logical_cores']} logical cores, {mach['usable_cores']} usable by this "
              f"process. **Shared machine**: load average (1, 5, 15 min) {started['load']} at the start and "
@@ -1125,7 +1353,7 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append("## What each figure includes\n")
     L.append(f"- **whole command**: `lurie-cert evaluate NET.npz --states X.npy --output U.npy --threads 1 --json` "
              f"on {_n(N)} states per input-bounded problem ({_n(cfg['states_constrained'])} per state-constrained "
-             f"one: issue 8 asks for 1e4, and their networks are slower), wall clock of the subprocess, best of {max(1, cfg['repeats'])}: Python start-up, "
+             f"one: issue 8 asks for 1e4, and their networks are slower; fewer where the headline says), wall clock of the subprocess, best of {max(1, cfg['repeats'])}: Python start-up, "
              "imports (numpy and the package), loading the network file and re-verifying its certificate in "
              "numpy (LMI at the stored rate, depth bound, cache laws re-derived), reading X.npy, the kernel on 1 "
              "thread, writing U.npy and the JSON line. State-constrained (\"measured\") networks add "
@@ -1140,6 +1368,9 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
              "are DAQP's simple bounds on the variables); state-constrained ones with the input bounds as simple "
              "bounds and the state rows as two-sided general rows. `solve_time` excludes DAQP's setup "
              "(`setup_time`, the factorisation of H, reported apart): a C deployment factorises once. "
+             "**DAQP warm** (headline): the same call with `dual_start` = the previous state's multipliers "
+             "(the states are independent draws, so this is an unrelated state's active set), and with "
+             "`dual_start` = the state's own optimal multipliers from the cold pass (a perfect guess). "
              "**DAQP Python call**: the wall clock of the `daqp.solve` loop per state (setup, solve, the "
              "call's overhead).")
     L.append(f"- **OSQP**: one `setup`, then `update(q=...)` (and `l`, `u` where the bounds depend on the state) "
@@ -1160,10 +1391,10 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append("")
 
     built = [r for r in rows if r["status"] == "built"]
-    L.append(f"## Speed per state ({_n(N)} states per input-bounded problem, {_n(cfg['states_constrained'])} per "
-             f"state-constrained one; solvers on the first {_n(cfg['solver_states'])})\n")
+    L.append(f"## Every method per state (the headline's state counts; solvers on the first "
+             f"{_n(cfg['solver_states'])})\n")
     L.append("| problem | kind | whole command | kernel, 1 thread | kernel, all cores | DAQP C solve | "
-             "DAQP Python call | OSQP, eps 1e-8 | explicit MPC | DAQP C / whole command | target |")
+             "DAQP Python call | OSQP, eps 1e-8 | explicit MPC | whole command / DAQP C | target |")
     L.append("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         d, o, p = r["daqp"], r["osqp"], r["ppopt"]
@@ -1175,12 +1406,12 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
             continue
         q = ratio(r)
         tgt = target_of(r["name"]) if r["kind"] == "input-bounded" else None
-        met = "" if tgt is None or q is None else (" (met)" if q >= tgt else " (**missed**)")
+        met = "" if tgt is None or q is None else (" (met)" if q <= tgt else " (**missed**)")
         whole = (f"{r['whole_us']:.3g} µs" if r.get("whole_us") is not None
                  else f"failed: {r.get('whole_error', '?')[:60]}")
         L.append(f"| {r['name']} | {r['kind']} | {whole} | {r['kernel_1t_us']:.3g} µs | "
-                 f"{r['kernel_all_us']:.3g} µs ({r['usable_cores']}) | {peers} | **{_f(q, '.2f')}x** | "
-                 f"{'>= ' + format(tgt, 'g') + 'x' + met if tgt else '-'} |")
+                 f"{r['kernel_all_us']:.3g} µs ({r['usable_cores']}) | {peers} | **{_f(q, '.2f')}** | "
+                 f"{'<= ' + format(tgt, 'g') + met if tgt else '-'} |")
     L.append("")
     if any(r["status"] != "built" for r in rows):
         L.append("Problems that do not build yet (the reason `lurie-cert build` gave; they are benchmarked "
@@ -1228,24 +1459,6 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
                 + ", ".join(sorted({r["build"]["reused"] for r in built if r["build"].get("reused")}))
                 + ") are reused, with their original build time" if any(r["build"].get("reused") for r in built)
                 else "") + ".\n")
-
-    misses = [r for r in built if r["kind"] == "input-bounded" and ratio(r) is not None
-              and ratio(r) < target_of(r["name"])]
-    L.append("## Targets (issue 14)\n")
-    L.append(f"On 1e6 states the whole command should be faster per state than DAQP's C solve on every "
-             "input-bounded problem, and at least 5x faster on the seed.\n")
-    ib = [r for r in built if r["kind"] == "input-bounded"]
-    if not ib:
-        L.append("No input-bounded problem was run.\n")
-    elif not misses:
-        L.append("Met on every input-bounded problem run here.\n")
-    for r in misses:
-        L.append(f"- **{r['name']}** misses: {explain(r)}")
-    if misses:
-        L.append("")
-    if N < 1_000_000:
-        L.append(f"(This run used {_n(N)} states per input-bounded problem, not the issue's 1e6: the fixed "
-                 f"start-up weighs {1_000_000 / N:.0f} times more per state here.)\n")
 
     sc = [r for r in built if r["kind"] == "state-constrained"]
     L.append("## Targets (issue 8, state-constrained problems)\n")
@@ -1399,6 +1612,11 @@ def main(argv=None):
     ap.add_argument("--exact-states", type=int, help="states for the exact check (default 1e4)")
     ap.add_argument("--repeats", type=int, help="repeats of each timing (default 3; --quick 1)")
     ap.add_argument("--ppopt-timeout", type=float, help="seconds per PPOPT run (default 600)")
+    ap.add_argument("--state-budget", type=float, metavar="SECONDS",
+                    help="a problem whose 1-thread kernel pass would exceed this runs on fewer states, a power of "
+                         "ten >= 1e4 (default 40; inf: never)")
+    ap.add_argument("--osqp-budget", type=float, metavar="SECONDS",
+                    help="OSQP's first pass stops after this (default 15)")
     ap.add_argument("--no-ppopt", action="store_true", help="skip explicit MPC")
     ap.add_argument("--ppopt-all", action="store_true",
                     help="run PPOPT even where a smaller problem of the same system (A, B) timed out")
@@ -1416,7 +1634,8 @@ def main(argv=None):
     for key, val in (("states", args.states_count), ("states_constrained", args.states_count_constrained),
                      ("solver_states", args.solver_states),
                      ("exact_states", args.exact_states), ("repeats", args.repeats),
-                     ("ppopt_timeout", args.ppopt_timeout)):
+                     ("ppopt_timeout", args.ppopt_timeout), ("state_budget_s", args.state_budget),
+                     ("osqp_budget", args.osqp_budget)):
         if val is not None:
             cfg[key] = val
     cfg["build_dir"] = args.build_dir
@@ -1436,7 +1655,8 @@ def main(argv=None):
     except ImportError:  # threadpoolctl comes with scikit-learn and scipy's test deps; BLAS env vars still apply
         threadpool_limits = None
     pin = Pinning(args.pin)
-    started = {"t": time.perf_counter(), "load": loadavg(), "time": time.strftime("%Y-%m-%d %H:%M %Z")}
+    started = {"t": time.perf_counter(), "load": loadavg(), "time": time.strftime("%Y-%m-%d %H:%M %Z"),
+               "uptime": uptime()}
     mach = machine_info()
     work = Path(tempfile.mkdtemp(prefix="lurie-bench-"))
 
@@ -1471,6 +1691,21 @@ def main(argv=None):
             b = build_cached(paths[name], meta, d / "net.npz", cfg["build_samples"], args.build_dir)
             log(f"[{name}] {'built' if b['ok'] else 'no build'} in {b['seconds']:.0f} s"
                 f"{' (reused)' if b.get('reused') else ''}")
+        for name in [] if args.no_ppopt else names:  # PPOPT's offline solve is kept in --build-dir too
+            problem, meta = load_suite_problem(paths[name])
+            qp = as_qp(problem)
+            reason = ppopt_skip(name, qp)
+            if reason:
+                log(f"[{name}] PPOPT {reason}")
+                continue
+            k = min(cfg["ppopt_eval"], cfg["exact_states"])
+            X = np.random.default_rng(SEED).uniform(meta["state_box_lo"], meta["state_box_hi"], size=(k, problem.n))
+            log(f"[{name}] PPOPT offline (timeout {cfg['ppopt_timeout']:.0f} s)")
+            z = np.zeros((k, qp.m))
+            p = ppopt_run(qp, meta, X, X, z, z, timeout=cfg["ppopt_timeout"], cache=args.build_dir / name)
+            if p.get("timeout"):
+                timed_out.append((name, problem, qp))
+            log(f"[{name}] PPOPT: {p.get('error') or str(p['regions']) + ' regions'}")
         return 0
 
     rows = []
@@ -1486,7 +1721,7 @@ def main(argv=None):
                 timed_out.append((name, prob, as_qp(prob)))
             rows.append(r)
             (work / "summary.json").write_text(json.dumps(rows, indent=1, default=str))
-    finished = {"t": time.perf_counter(), "load": loadavg()}
+    finished = {"t": time.perf_counter(), "load": loadavg(), "uptime": uptime()}
     N = cfg["states"]
     figs = {"bench_speed": fig_speed(out_dir / "figures" / "bench_speed.png", rows),
             "bench_ratio": fig_ratio(out_dir / "figures" / "bench_ratio.png", rows),

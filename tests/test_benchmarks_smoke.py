@@ -42,12 +42,22 @@ def test_quick_run_writes_the_report(tmp_path):
     lines = text.splitlines()
     header = next(line for line in lines if line.startswith("| problem | kind | whole command"))
     assert "DAQP C solve" in header and "DAQP Python call" in header
-    speed = [line for line in lines if line.startswith("| seed | input-bounded |")]
+    at = lines.index(header)
+    speed = [line for line in lines[at:] if line.startswith("| seed | input-bounded |")][:1]
     assert len(speed) == 1
     cells = [c.strip() for c in speed[0].strip("|").split("|")]
     assert len(cells) == len(header.strip("|").split("|"))
     daqp_c = cells[header.strip("|").split("|").index(" DAQP C solve ")]
     assert daqp_c.split()[1] == "µs" and float(daqp_c.split()[0]) > 0
+    # the headline: whole command / DAQP and kernel / DAQP as numbers, with a verdict against the target
+    top = next(line for line in lines if line.startswith("| problem | kind | states |"))
+    names = [c.strip() for c in top.strip("|").split("|")]
+    row = next(line for line in lines if line.startswith("| seed | input-bounded | 2e4 |"))
+    vals = dict(zip(names, (c.strip() for c in row.strip("|").split("|"))))
+    assert float(vals["**whole / DAQP**"].strip("*")) > 0 and float(vals["**kernel / DAQP**"].strip("*")) > 0
+    assert vals["target whole / DAQP"] == "<= 0.2"
+    assert vals["verdict"].startswith(("met", "**missed by"))
+    assert "load average" in text  # the machine's load (uptime) is recorded
     soundness = next(line for line in lines if line.startswith("| seed | 10 | certified |"))
     assert "**0** of" in soundness  # no state with a reported bound below its actual error
     width = None  # every row of every table has its header's number of cells

@@ -1,11 +1,24 @@
 """Online speed across the benchmark suite, against DAQP, OSQP and explicit MPC, in one run.
 
 Writes ``reports/benchmarks.md`` and ``reports/figures/bench_*.png`` (or the
-same names under ``--out DIR``).  Run::
+same names under ``--out DIR``).  Run, from the checkout with its venv::
 
-    OPENBLAS_NUM_THREADS=1 .venv/bin/python reports/benchmarks.py            # the whole suite
-    .venv/bin/python reports/benchmarks.py --quick                            # smoke run
+    # the whole suite, unattended (builds every network first; the builds and PPOPT's offline
+    # solves are kept in .bench-build and reused while the library source is unchanged)
+    OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 .venv/bin/python reports/benchmarks.py --build-dir .bench-build
+
+    # builds (and PPOPT offline) only, e.g. ahead of a timed run
+    .venv/bin/python reports/benchmarks.py --build-only --build-dir .bench-build
+    .venv/bin/python reports/benchmarks.py --quick                            # smoke run (~1 min)
     .venv/bin/python reports/benchmarks.py --problems seed,afti16 --states-count 100000
+
+The headline is the issue's comparison: per problem, the time ratios whole
+command / DAQP C solve and kernel / DAQP, 1 core each, on the same states in
+the same run, and for every missed target by how much and why.  1e6 states per
+input-bounded problem and 1e5 per state-constrained one, except that a problem
+whose 1-thread kernel would take more than ``--state-budget`` seconds (40) per
+pass runs on the largest power of ten of states that fits (at least 1e4),
+which the report says.
 
 For every problem of ``examples/suite`` (:func:`lurie_cert.suite.suite_paths`):
 
@@ -21,13 +34,14 @@ For every problem of ``examples/suite`` (:func:`lurie_cert.suite.suite_paths`):
 
    * the **whole command** ``lurie-cert evaluate NET.npz --states X.npy
      --output U.npy --threads 1 --json``, wall clock of the subprocess, best
-     of 3;
+     of 3 (one pass where a pass takes more than 15 s);
    * the **kernel** in-process (``lurie_cert.fasteval.evaluate_batch``) on
      1 thread and on all usable cores;
    * the **start-up**: the whole command on 1 state, with a breakdown;
-   * **DAQP**: its own timer ``info["solve_time"]`` summed over the states,
-     cold (a new ``daqp.solve`` per state), simple-bound form; and,
-     separately, the wall clock of the Python call;
+   * **DAQP**: its own timer ``info["solve_time"]`` averaged over the states,
+     cold (a new ``daqp.solve`` per state), simple-bound form; warm started
+     (``dual_start``: the previous state's multipliers, and the state's own
+     optimal ones), reported apart; and the wall clock of the Python call;
    * **OSQP**: one setup, then ``update`` + ``solve`` per state, warm
      started, eps_abs = eps_rel = 1e-8, its own timer;
    * **PPOPT** (explicit MPC) in a subprocess with a timeout;
@@ -283,7 +297,7 @@ def whole_command(net_path, x_path, u_path, *, repeats, fallback, pin):
         cmd += ["--fallback", "exact"]
     best, data, cpu = np.inf, None, np.inf
     for rep in range(max(1, repeats)):
-        if rep and best > 30:  # a pass of more than 30 s is its own average: one is enough
+        if rep and best > 15:  # a pass of more than 15 s is its own average: one is enough
             break
         r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
@@ -419,10 +433,10 @@ def kernel_times(built, X, *, repeats, pin):
     evaluate_batch(built, X[: min(1000, X.shape[0])], threads=1)  # load the compiled kernel first
     with pin:
         t1, res = best_of(lambda: evaluate_batch(built, X, threads=1), 1)
-        if t1 < 30 and repeats > 1:
+        if t1 < 15 and repeats > 1:
             t1b, _ = best_of(lambda: evaluate_batch(built, X, threads=1), repeats - 1)
             t1 = min(t1, t1b)
-    reps = repeats if t1 < 30 else 1
+    reps = repeats if t1 < 15 else 1
     tall, _ = best_of(lambda: evaluate_batch(built, X, threads=None), reps)
     return t1, tall, res
 
@@ -1017,7 +1031,7 @@ def explain(r):
         lines.append(f"One layer costs {r['layer_us']:.3g} µs/state (fixed depth, no polish), so the layers take "
                      f"about {layer_part:.3g} µs/state ({100 * share:.0f}% of the kernel) and the polish "
                      f"(solves, cache look-up, KKT checks) and per-state overhead the other "
-                     f"{max(rest, 0):.3g} µs: {'the layers' if share >= 0.5 else 'the polish'} dominate.")
+                     f"{max(rest, 0):.3g} µs: {'the layers dominate' if share >= 0.5 else 'the polish dominates'}.")
     if fixed_us is not None and r["kernel_1t_us"] <= tgt * d:
         lines.append("The kernel alone meets the target: what misses is the command's fixed start-up and I/O.")
     else:
@@ -1048,7 +1062,11 @@ def _get(r, key):
     return r.get(key)
 
 
+MARKERS = "o^sDvPX*"
+
+
 def fig_speed(path, rows):
+    """One row per problem, one marker per method, µs per state on a log axis."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1057,29 +1075,31 @@ def fig_speed(path, rows):
     built = [r for r in rows if r["status"] == "built"]
     if not built:
         return False
-    k = len(METHODS)
-    fig, ax = plt.subplots(figsize=(9, 0.36 * k * len(built) + 2.4))
-    h = 0.8 / k
+    fig, ax = plt.subplots(figsize=(9, 0.45 * len(built) + 2.6))
+    y = np.arange(len(built))
+    vals = []
     for j, (label, key, color) in enumerate(METHODS):
         ys, vs = [], []
         for i, r in enumerate(built):
             v = _get(r, key)
             if v is not None and np.isfinite(v):
-                ys.append(i + j * h)
+                ys.append(i)
                 vs.append(v)
-        ax.barh(ys, vs, height=h * 0.9, color=color, label=label)
-        for y, v in zip(ys, vs):
-            ax.text(v * 1.06, y, f"{v:.3g}", va="center", fontsize=6)
-    ax.set_yticks([i + 0.4 - h / 2 for i in range(len(built))])
-    ax.set_yticklabels([f"{r['name']}\n{r['units']} units" for r in built], fontsize=8)
+        vals += vs
+        ax.scatter(vs, ys, marker=MARKERS[j % len(MARKERS)], s=42, color=color, label=label, zorder=3,
+                   edgecolors="k", linewidths=0.4)
+    for yi in y:
+        ax.axhline(yi, color="0.9", lw=0.6, zorder=1)
+    ax.set_yticks(y)
+    ax.set_yticklabels([f"{r['name']} ({r['units']} units, {_n(r['states'])} states)" for r in built], fontsize=8)
     ax.invert_yaxis()
     ax.set_xscale("log")
     ax.set_xlabel("µs per state (log scale; same states, same run; 1 core unless 'all cores')")
-    ax.set_title("First control move: time per state across the suite", fontsize=9, pad=48)
+    ax.set_title("First control move: time per state across the suite", fontsize=9, pad=58)
     ax.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=3, frameon=False)
-    lo = min(v for r in built for _, key, _ in METHODS if (v := _get(r, key)) is not None and np.isfinite(v))
-    hi = max(v for r in built for _, key, _ in METHODS if (v := _get(r, key)) is not None and np.isfinite(v))
-    ax.set_xlim(lo / 2, hi * 8)
+    if vals:
+        ax.set_xlim(min(vals) / 2, max(vals) * 2)
+    ax.grid(axis="x", which="major", color="0.85", lw=0.5)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
     plt.close(fig)
@@ -1353,7 +1373,8 @@ def write_report(out_dir, rows, mach, cfg, args, started, finished, figs, cmdlin
     L.append("## What each figure includes\n")
     L.append(f"- **whole command**: `lurie-cert evaluate NET.npz --states X.npy --output U.npy --threads 1 --json` "
              f"on {_n(N)} states per input-bounded problem ({_n(cfg['states_constrained'])} per state-constrained "
-             f"one: issue 8 asks for 1e4, and their networks are slower; fewer where the headline says), wall clock of the subprocess, best of {max(1, cfg['repeats'])}: Python start-up, "
+             f"one: issue 8 asks for 1e4, and their networks are slower; fewer where the headline says), wall clock "
+             f"of the subprocess, best of {max(1, cfg['repeats'])} (1 where a pass takes over 15 s): Python start-up, "
              "imports (numpy and the package), loading the network file and re-verifying its certificate in "
              "numpy (LMI at the stored rate, depth bound, cache laws re-derived), reading X.npy, the kernel on 1 "
              "thread, writing U.npy and the JSON line. State-constrained (\"measured\") networks add "

@@ -231,11 +231,45 @@ def code_key(path, samples):
     return h.hexdigest()[:16]
 
 
+@contextlib.contextmanager
+def cache_lock(path):
+    """Hold ``path`` (a lock file with this pid) while filling a cache entry; wait while another live run holds it.
+
+    A build-only run can then fill ``--build-dir`` while a timed run starts: the timed run waits for an
+    entry being made instead of making it twice.
+    """
+    while True:
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            break
+        except FileExistsError:
+            try:
+                pid = int(Path(path).read_text() or "0")
+                os.kill(pid, 0)
+            except (ValueError, ProcessLookupError, FileNotFoundError):
+                Path(path).unlink(missing_ok=True)  # left by a run that died
+                continue
+            except PermissionError:
+                pass
+            time.sleep(2)
+    try:
+        os.write(fd, str(os.getpid()).encode())
+        os.close(fd)
+        yield
+    finally:
+        Path(path).unlink(missing_ok=True)
+
+
 def build_cached(path, meta, net_path, samples, build_dir):
     """``build``, or its earlier result from ``build_dir`` if the same code built the same problem."""
     if build_dir is None:
         return build(path, meta, net_path, samples)
     build_dir.mkdir(parents=True, exist_ok=True)
+    with cache_lock(build_dir / f"{meta['name']}.lock"):
+        return _build_cached(path, meta, net_path, samples, build_dir)
+
+
+def _build_cached(path, meta, net_path, samples, build_dir):
     key = code_key(path, samples)
     side, net = build_dir / f"{meta['name']}.build.json", build_dir / f"{meta['name']}.npz"
     if side.exists():
@@ -431,14 +465,21 @@ def layer_cost(built, X, *, pin, seconds=3.0):
 def kernel_times(built, X, *, repeats, pin):
     """In-process kernel, 1 thread (optionally pinned) and all usable cores; repeats shrink if slow."""
     evaluate_batch(built, X[: min(1000, X.shape[0])], threads=1)  # load the compiled kernel first
+    t1, cpu1, res = np.inf, np.inf, None
     with pin:
-        t1, res = best_of(lambda: evaluate_batch(built, X, threads=1), 1)
-        if t1 < 15 and repeats > 1:
-            t1b, _ = best_of(lambda: evaluate_batch(built, X, threads=1), repeats - 1)
-            t1 = min(t1, t1b)
+        for rep in range(max(1, repeats)):
+            if rep and t1 >= 15:
+                break
+            c, t = time.process_time(), time.perf_counter()
+            out = evaluate_batch(built, X, threads=1)
+            t, c = time.perf_counter() - t, time.process_time() - c
+            res = res or out
+            # CPU time of this process over the pass (the kernel's thread included): the wall clock less
+            # the time it waited for a core on a loaded machine
+            t1, cpu1 = min(t1, t), min(cpu1, c)
     reps = repeats if t1 < 15 else 1
     tall, _ = best_of(lambda: evaluate_batch(built, X, threads=None), reps)
-    return t1, tall, res
+    return t1, tall, res, cpu1
 
 
 # --------------------------------------------------------------------------
@@ -651,6 +692,14 @@ np.savez(sys.argv[2], **out)
 
 
 def ppopt_run(qp, meta, X_eval, X_locate, exact_eval, exact_locate, *, timeout, algorithm="graph", cache=None):
+    if cache is None:
+        return _ppopt_run(qp, meta, X_eval, X_locate, exact_eval, exact_locate, timeout=timeout, algorithm=algorithm)
+    with cache_lock(f"{cache}.ppopt.lock"):
+        return _ppopt_run(qp, meta, X_eval, X_locate, exact_eval, exact_locate, timeout=timeout,
+                          algorithm=algorithm, cache=cache)
+
+
+def _ppopt_run(qp, meta, X_eval, X_locate, exact_eval, exact_locate, *, timeout, algorithm="graph", cache=None):
     """Explicit MPC with PPOPT, offline and online, in a subprocess with a timeout.
 
     ``cache``: a path prefix (in ``--build-dir``) where the offline result (regions, or the timeout) is kept
@@ -869,6 +918,13 @@ def bench_problem(path, cfg, work, *, pin, skip_ppopt, ppopt_skip_reason, log, c
     form = solver_form(qp)
     log(f"[{name}] DAQP on {ns} states")
     row["daqp"] = daqp_times(qp, form, X[:ns], exact_u, pin=pin, repeats=cfg["repeats"])
+    if b["ok"] and "solve_us" in row["daqp"]:
+        # the kernel on DAQP's own states, right after it: a ratio that load drift within the run moves less
+        built = load_network(net_path)
+        evaluate_batch(built, X[: min(1000, ns)], threads=1)
+        with pin:
+            t, _ = best_of(lambda: evaluate_batch(built, X[:ns], threads=1), max(3, cfg["repeats"]))
+        row["kernel_paired_us"] = t / ns * 1e6
     log(f"[{name}] OSQP on {ns} states")
     row["osqp"] = osqp_times(qp, form, X[:ns], exact_u, pin=pin, repeats=cfg["repeats"],
                              budget_s=cfg["osqp_budget"])
@@ -913,8 +969,9 @@ def _bench_network(row, net_path, X, exact_u, feasible, cfg, d, *, pin, log):
     row["fallback"] = fallback
 
     log(f"[{name}] kernel in-process on {N} states")
-    t1, tall, res = kernel_times(built, X, repeats=cfg["repeats"], pin=pin)
+    t1, tall, res, cpu1 = kernel_times(built, X, repeats=cfg["repeats"], pin=pin)
     row["kernel_1t_us"] = t1 / N * 1e6
+    row["kernel_1t_cpu_us"] = cpu1 / N * 1e6
     row["kernel_all_us"] = tall / N * 1e6
     row["usable_cores"] = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     row["layers_mean"] = float(res.layers.mean())
@@ -1270,7 +1327,12 @@ def headline(L, rows, cfg, args, started, finished):
              "timer `info[\"solve_time\"]` (setup excluded), simple-bound form on input-bounded problems, cold "
              "(no start), on the first " + _n(cfg["solver_states"]) + " of the same states; *DAQP warm*: "
              "`dual_start` = the previous state's multipliers, and = the state's own optimal multipliers "
-             "(DAQP's best case: a perfect active-set guess). 1 core each: every process is single-threaded "
+             "(DAQP's best case: a perfect active-set guess); *on DAQP's states right after it*: the kernel "
+             "timed again on DAQP's states just after DAQP (best of 3), so that a change of the machine's load "
+             "between the two moves the ratio less (a short pass is also likelier to fall in a quiet moment, "
+             "so it favours the kernel; the 1e6-state pass favours DAQP, whose passes are short). *CPU*: the "
+             "process's CPU time per state over the same pass (the wall clock less the waits for a core); "
+             "ratios use the wall clock, as DAQP's timer does. 1 core each: every process is single-threaded "
              "(`--threads 1` / `threads=1`; BLAS limited to 1 thread by threadpoolctl in this process and "
              "OPENBLAS/OMP/MKL_NUM_THREADS=1 in every subprocess; DAQP and OSQP are single-threaded)"
              + (f", and pinned to CPU {args.pin} with `taskset -c {args.pin}` / `sched_setaffinity`."
@@ -1279,9 +1341,9 @@ def headline(L, rows, cfg, args, started, finished):
              + f" Machine load (`uptime`) at the start: `{started['uptime']}`; at the end: "
                f"`{finished['uptime']}`.\n")
     L.append("| problem | kind | states | whole command | kernel, 1 thread | DAQP C solve, cold | DAQP warm: "
-             "previous state / own active set | **whole / DAQP** | **kernel / DAQP** | kernel / DAQP warm (own "
-             "set) | target whole / DAQP | verdict |")
-    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+             "previous state / own active set | **whole / DAQP** | **kernel / DAQP** | kernel / DAQP, on DAQP's "
+             "states right after it | kernel / DAQP warm (own set) | target whole / DAQP | verdict |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in built:
         d = r["daqp"]
         q, qk = ratio(r), ratio(r, "kernel_1t_us")
@@ -1298,9 +1360,13 @@ def headline(L, rows, cfg, args, started, finished):
             verdict = f"**missed by {q / tgt:.2f}x**"
         asked = r.get("states_asked", r["states"])
         states = _n(r["states"]) + ("" if r["states"] >= asked else f" (of {_n(asked)}: time budget)")
-        whole = f"{r['whole_us']:.3g} µs" if r.get("whole_us") else "failed"
-        L.append(f"| {r['name']} | {r['kind']} | {states} | {whole} | {r['kernel_1t_us']:.3g} µs | "
+        w = r.get("whole_json") or {}
+        whole = (f"{r['whole_us']:.3g} µs (CPU {w['_cpu_s'] / r['whole_s'] * r['whole_us']:.3g})"
+                 if r.get("whole_us") and "_cpu_s" in w else "failed")
+        kcpu = f" (CPU {r['kernel_1t_cpu_us']:.3g})" if r.get("kernel_1t_cpu_us") else ""
+        L.append(f"| {r['name']} | {r['kind']} | {states} | {whole} | {r['kernel_1t_us']:.3g} µs{kcpu} | "
                  f"{d['solve_us']:.3g} µs | {_f(wp)} / {_f(wo)} µs | **{_f(q, '.2f')}** | **{_f(qk, '.2f')}** | "
+                 f"{_f(ratio(r, 'kernel_paired_us'), '.2f')} | "
                  f"{_f(r['kernel_1t_us'] / wo if wo else None, '.2f')} | "
                  f"{'<= ' + format(tgt, 'g') if tgt else '-'} | {verdict} |")
     L.append("")

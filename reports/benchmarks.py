@@ -158,9 +158,9 @@ def uptime():
 
 def loadavg():
     try:
-        return tuple(round(v, 2) for v in os.getloadavg())
+        return [round(v, 2) for v in os.getloadavg()]
     except OSError:
-        return (float("nan"),) * 3
+        return [float("nan")] * 3
 
 
 def sub_env():
@@ -1715,7 +1715,12 @@ def main(argv=None):
     ap.add_argument("--pin", type=int, metavar="CPU", help="pin single-core measurements to this CPU")
     ap.add_argument("--out", type=Path, default=ROOT / "reports",
                     help="directory for benchmarks.md and figures/ (default: reports/)")
+    ap.add_argument("--render", type=Path, metavar="JSON",
+                    help="only rewrite benchmarks.md and the figures (in --out) from a run's benchmarks.json")
     args = ap.parse_args(argv)
+    if args.render is not None:
+        render(args.out, json.loads(args.render.read_text()))
+        return 0
 
     cfg = dict(QUICK if args.quick else FULL)
     for key, val in (("states", args.states_count), ("states_constrained", args.states_count_constrained),
@@ -1809,10 +1814,6 @@ def main(argv=None):
             rows.append(r)
             (work / "summary.json").write_text(json.dumps(rows, indent=1, default=str))
     finished = {"t": time.perf_counter(), "load": loadavg(), "uptime": uptime()}
-    N = cfg["states"]
-    figs = {"bench_speed": fig_speed(out_dir / "figures" / "bench_speed.png", rows),
-            "bench_ratio": fig_ratio(out_dir / "figures" / "bench_ratio.png", rows),
-            "bench_work": fig_work(out_dir / "figures" / "bench_work.png", rows)}
     given = list(argv if argv is not None else sys.argv[1:])
     shown = ["reports/benchmarks.py"]
     skip = False
@@ -1825,9 +1826,23 @@ def main(argv=None):
             continue
         if not a.startswith("--out="):
             shown.append(a)
-    write_report(out_dir, rows, mach, cfg, args, started, finished, figs, " ".join(shown))
-    print(f"wrote {out_dir / 'benchmarks.md'}; raw figures in {work / 'summary.json'}", file=sys.stderr)
+    run = {"rows": rows, "machine": mach, "cfg": cfg, "pin": args.pin, "started": started, "finished": finished,
+           "cmdline": " ".join(shown)}
+    (out_dir / "benchmarks.json").write_text(json.dumps(run, indent=1, default=str))
+    render(out_dir, run)
+    print(f"wrote {out_dir / 'benchmarks.md'} and its raw figures {out_dir / 'benchmarks.json'}", file=sys.stderr)
     return 0
+
+
+def render(out_dir, run):
+    """benchmarks.md and the figures from a run's raw figures (``--render benchmarks.json``)."""
+    rows = run["rows"]
+    (out_dir / "figures").mkdir(parents=True, exist_ok=True)
+    figs = {"bench_speed": fig_speed(out_dir / "figures" / "bench_speed.png", rows),
+            "bench_ratio": fig_ratio(out_dir / "figures" / "bench_ratio.png", rows),
+            "bench_work": fig_work(out_dir / "figures" / "bench_work.png", rows)}
+    write_report(out_dir, rows, run["machine"], run["cfg"], argparse.Namespace(pin=run["pin"]), run["started"],
+                 run["finished"], figs, run["cmdline"])
 
 
 if __name__ == "__main__":

@@ -585,7 +585,13 @@ def daqp_times(qp, form, X, exact_u, *, pin, repeats=1):
         runs = [run(start) for _ in range(max(1, passes))]
         r = min(runs, key=lambda z: z["solve"].mean())
         ne = min(exact_u.shape[0], count)
+        # a solve that took more than 10x the median and 50 µs more waited for a core (a time slice of a
+        # loaded machine is milliseconds): the mean without them is what an idle machine would show
+        med = np.median(r["solve"])
+        quiet = r["solve"] <= max(10 * med, med + 50e-6)
         return {"solve_us": float(r["solve"].mean() * 1e6),
+                "solve_us_quiet": float(r["solve"][quiet].mean() * 1e6),
+                "preempted": float(1 - quiet.mean()),
                 "solve_us_median": float(min(np.median(z["solve"]) for z in runs) * 1e6),
                 "setup_us": float(min(z["setup"].mean() for z in runs) * 1e6),
                 "python_us": float(min(z["wall"] for z in runs) / count * 1e6),
@@ -736,7 +742,9 @@ def _ppopt_run(qp, meta, X_eval, X_locate, exact_eval, exact_locate, *, timeout,
                 old = {}
         if side is not None and old:
             if old.get("error"):
-                return {**old["result"], "reused": True}
+                when = f"{old['when']}, load {old['load'][0]}" if old.get("when") else "an earlier run"
+                return {**old["result"], "error": f"{old['result']['error']} ({when}; kept in --build-dir)",
+                        "reused": True}
             wall, reused = old["wall"], True
         else:
             src.write_text(_PPOPT)
@@ -751,7 +759,8 @@ def _ppopt_run(qp, meta, X_eval, X_locate, exact_eval, exact_locate, *, timeout,
                 failed = {"error": f"did not finish within {timeout:.0f} s", "timeout": True}
             if side is not None:
                 side.write_text(json.dumps({"key": key, "error": failed is not None, "result": failed,
-                                            "wall": None if failed else wall}))
+                                            "wall": None if failed else wall,
+                                            "when": time.strftime("%Y-%m-%d %H:%M %Z"), "load": loadavg()}))
             if failed:
                 return failed
             reused = False
@@ -1332,7 +1341,9 @@ def headline(L, rows, cfg, args, started, finished):
              "between the two moves the ratio less (a short pass is also likelier to fall in a quiet moment, "
              "so it favours the kernel; the 1e6-state pass favours DAQP, whose passes are short). *CPU*: the "
              "process's CPU time per state over the same pass (the wall clock less the waits for a core); "
-             "ratios use the wall clock, as DAQP's timer does. 1 core each: every process is single-threaded "
+             "ratios use the wall clock, as DAQP's timer does. *kernel CPU / DAQP without preempted solves*: the "
+             "same comparison with the waits for a core taken out of both (DAQP's solves longer than 10x its "
+             "median and 50 µs more dropped from its mean): what a quiet machine would show. 1 core each: every process is single-threaded "
              "(`--threads 1` / `threads=1`; BLAS limited to 1 thread by threadpoolctl in this process and "
              "OPENBLAS/OMP/MKL_NUM_THREADS=1 in every subprocess; DAQP and OSQP are single-threaded)"
              + (f", and pinned to CPU {args.pin} with `taskset -c {args.pin}` / `sched_setaffinity`."
@@ -1342,8 +1353,9 @@ def headline(L, rows, cfg, args, started, finished):
                f"`{finished['uptime']}`.\n")
     L.append("| problem | kind | states | whole command | kernel, 1 thread | DAQP C solve, cold | DAQP warm: "
              "previous state / own active set | **whole / DAQP** | **kernel / DAQP** | kernel / DAQP, on DAQP's "
-             "states right after it | kernel / DAQP warm (own set) | target whole / DAQP | verdict |")
-    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+             "states right after it | kernel CPU / DAQP without preempted solves | kernel / DAQP warm (own set) | "
+             "target whole / DAQP | verdict |")
+    L.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in built:
         d = r["daqp"]
         q, qk = ratio(r), ratio(r, "kernel_1t_us")
@@ -1367,6 +1379,7 @@ def headline(L, rows, cfg, args, started, finished):
         L.append(f"| {r['name']} | {r['kind']} | {states} | {whole} | {r['kernel_1t_us']:.3g} µs{kcpu} | "
                  f"{d['solve_us']:.3g} µs | {_f(wp)} / {_f(wo)} µs | **{_f(q, '.2f')}** | **{_f(qk, '.2f')}** | "
                  f"{_f(ratio(r, 'kernel_paired_us'), '.2f')} | "
+                 f"{_f(r['kernel_1t_cpu_us'] / d['solve_us_quiet'] if d.get('solve_us_quiet') and r.get('kernel_1t_cpu_us') else None, '.2f')} | "
                  f"{_f(r['kernel_1t_us'] / wo if wo else None, '.2f')} | "
                  f"{'<= ' + format(tgt, 'g') if tgt else '-'} | {verdict} |")
     L.append("")
@@ -1719,7 +1732,18 @@ def main(argv=None):
                     help="only rewrite benchmarks.md and the figures (in --out) from a run's benchmarks.json")
     args = ap.parse_args(argv)
     if args.render is not None:
-        render(args.out, json.loads(args.render.read_text()))
+        run = json.loads(args.render.read_text())
+        if isinstance(run, list):  # the per-problem summary.json of an interrupted run
+            t = args.render.stat().st_mtime
+            cfg = {**(QUICK if args.quick else FULL), "build_dir": args.build_dir}
+            run = {"rows": run, "machine": machine_info(), "cfg": cfg, "pin": args.pin,
+                   "started": {"t": 0.0, "load": run[0]["load_start"], "time": time.strftime(
+                       "%Y-%m-%d %H:%M %Z", time.localtime(t)) + " (interrupted run; time of its last problem)",
+                       "uptime": f"load average {run[0]['load_start']}"},
+                   "finished": {"t": 0.0, "load": run[-1]["load_end"],
+                                "uptime": f"load average {run[-1]['load_end']}"},
+                   "cmdline": "reports/benchmarks.py (interrupted; rendered with --render from its summary.json)"}
+        render(args.out, run)
         return 0
 
     cfg = dict(QUICK if args.quick else FULL)

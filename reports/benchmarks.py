@@ -582,7 +582,9 @@ def daqp_times(qp, form, X, exact_u, *, pin, repeats=1):
         return {"wall": wall, "solve": solve_t, "setup": setup_t, "flags": flags, "iters": iters, "U": U}
 
     def best(start, passes):
-        runs = [run(start) for _ in range(max(1, passes))]
+        runs = [run(start)]
+        while len(runs) < passes and runs[-1]["wall"] < 10:  # a pass of 10 s is its own average
+            runs.append(run(start))
         r = min(runs, key=lambda z: z["solve"].mean())
         ne = min(exact_u.shape[0], count)
         # a solve that took more than 10x the median and 50 µs more waited for a core (a time slice of a
@@ -601,8 +603,9 @@ def daqp_times(qp, form, X, exact_u, *, pin, repeats=1):
     with pin:
         cold = best(lambda i: None, repeats)  # passes over the same states; each solve cold
         own = [np.array(v) for v in lams]  # the optimal multipliers of the last cold pass
-        warm_prev = best(lambda i: lams[i - 1] if i else None, repeats)
-        warm_own = best(lambda i: own[i], repeats)
+        warm_passes = repeats if cold["python_us"] * count < 3e6 else 1  # long passes: one of each warm start
+        warm_prev = best(lambda i: lams[i - 1] if i else None, warm_passes)
+        warm_own = best(lambda i: own[i], warm_passes)
     out = {"states": int(count), "passes": max(1, repeats), **cold,
            "warm_prev": warm_prev, "warm_own": warm_own,
            "warm_prev_us": warm_prev["solve_us"], "warm_own_us": warm_own["solve_us"],

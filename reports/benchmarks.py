@@ -1121,7 +1121,7 @@ METHODS = (("whole command (1 thread)", "whole_us", "tab:green"),
            ("DAQP C solve, warm (own active set)", ("daqp", "warm_own_us"), "cornflowerblue"),
            ("DAQP Python call", ("daqp", "python_us"), "lightsteelblue"),
            ("OSQP (own timer, eps 1e-8)", ("osqp", "own_us"), "tab:orange"),
-           ("explicit MPC (PPOPT regions, numpy search)", ("ppopt", "locate_us"), "tab:purple"))
+           ("explicit MPC (PPOPT, numpy search)", ("ppopt", "locate_us"), "tab:purple"))
 
 
 def _get(r, key):

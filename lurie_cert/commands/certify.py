@@ -23,8 +23,10 @@ def add_certificate_options(p, *, gain=True):
     p.add_argument("--scaling", choices=("none", "jacobi", "auto"), default=None,
                    help="row scaling of the units (default auto: Jacobi and the minimum-condition "
                         "scaling, the better kept; never worse than jacobi)")
-    p.add_argument("--solver", choices=("auto", "clarabel", "scs"), default="auto",
-                   help="SDP solver where no closed form applies (default: auto, Clarabel up to 16 units)")
+    p.add_argument("--solver", choices=("auto", "clarabel", "scs", "riccati"), default="auto",
+                   help="where no closed form applies (default auto: Clarabel up to 16 units, beyond them "
+                        "the KYP/Riccati path; riccati: multipliers searched in the frequency domain, P "
+                        "from a Riccati equation, verified like an SDP's point; scs/clarabel force the SDP)")
 
 
 def register(sub):
@@ -48,7 +50,7 @@ def register(sub):
 def _fir(args):
     if args.fir_order < 1:
         raise InputError(f"--fir-order must be at least 1, found {args.fir_order}")
-    return args.fir_order if args.multiplier == "zames-falb" else 1
+    return args.fir_order  # the circle criterion has no lags and does not use it (Multiplier.from_options)
 
 
 def run(args):

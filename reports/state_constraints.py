@@ -322,6 +322,27 @@ def checks(results):
     return out
 
 
+def targets(results):
+    """Issue 8's "Done when" for route 1 and route 2, each ``(description, met)``."""
+    out = []
+    for r in results:
+        n, r1 = r["name"], r.get("route1", {})
+        built = r1.get("build_exit") == 0
+        out.append((f"{n}: `build` succeeds (exit {r1.get('build_exit')}, status {r1.get('build_status')})", built))
+        if built:
+            out.append((f"{n}: at least 99% of the states certified at tol 1e-6 within the cap "
+                        f"({100 * r1['certified_share']:.2f}%)", r1["certified_share"] >= 0.99))
+            out.append((f"{n}: no state with a reported bound below its actual error ({r1['unsound']})",
+                        r1["unsound"] == 0))
+            out.append((f"{n}: with `--fallback exact` every state correct to 1e-9 relative to max(1, |u|) "
+                        f"(worst {r1['fallback_rel_error_max']:.2g}; {r1['fallback_above_1e-9']} above)",
+                        r1["fallback_above_1e-9"] == 0))
+        ok2 = [s for s in r.get("route2", []) if s.get("build_exit") == 0]
+        out.append((f"{n}: the soft formulation reports its depth and violation bound "
+                    f"({len(ok2)} of {len(r.get('route2', []))} weights built)", bool(ok2)))
+    return out
+
+
 def write_report(out_dir, results, config, figures, elapsed):
     ck = checks(results)
     passed = all(ok for _, ok in ck)
@@ -351,7 +372,7 @@ def write_report(out_dir, results, config, figures, elapsed):
          "The network computes the soft MPC, not the hard one.",
          ""]
     L += ["## Route 1: the hard MPC, certified state by state", "",
-          "| problem | units / variables | build samples | build s | cap (measured) | certified at 1e-6 "
+          "| problem | units / variables | build states (vertices + random) | build s | cap (measured) | certified at 1e-6 "
           "| polished | layers mean / max | max reported bound | bound < actual error | uncertified "
           "(at the cap) | `--fallback exact`: max error rel. max(1,abs(u)) | states above 1e-9 |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -363,7 +384,8 @@ def write_report(out_dir, results, config, figures, elapsed):
             L.append(f"| {r['name']} | {r['units']} / {r['variables']} | {r1['samples']} | "
                      f"{r1['build_seconds']:.0f} | build failed: {r1.get('build_reason')} |" + " |" * 9)
             continue
-        L.append(f"| {r['name']} | {r1['units']} / {r['variables']} | {r1['samples']} | "
+        L.append(f"| {r['name']} | {r1['units']} / {r['variables']} | "
+                 f"{r1['build_states'] - r1['samples']} + {r1['samples']} | "
                  f"{r1['build_seconds']:.0f} | {r1['cap']} | {100 * r1['certified_share']:.2f}% | "
                  f"{100 * r1['polished_share']:.2f}% | {r1['layers_mean']:.2f} / {r1['layers_max']} | "
                  f"{fmt(r1['bound_max_certified'])} | {r1['unsound']} | {r1['uncertified']} "
@@ -425,7 +447,11 @@ def write_report(out_dir, results, config, figures, elapsed):
         L.append(f"| {r['name']} | {a} | {bpart} |")
     L += ["", "Route 2 is shown at its largest weight (the one closest to the hard MPC); the other "
           "weights are in the table above.", ""]
-    L += ["## Soundness checks", "",
+    tg = targets(results)
+    L += ["## Issue 8's \"Done when\"", "",
+          f"{sum(ok for _, ok in tg)} of {len(tg)} met.", ""]
+    L += [f"- {'met' if ok else '**NOT MET**'}: {d}" for d, ok in tg]
+    L += ["", "## Soundness checks", "",
           f"**{'All passed' if passed else 'FAILED'}** ({sum(ok for _, ok in ck)} of {len(ck)}).", ""]
     L += [f"- {'pass' if ok else '**FAIL**'}: {d}" for d, ok in ck]
     skipped = config.get("skipped") or []
@@ -440,6 +466,7 @@ def write_report(out_dir, results, config, figures, elapsed):
     (out_dir / "state_constraints.json").write_text(json.dumps(
         {"config": {k: v for k, v in config.items() if k != "discussion"}, "results": results,
          "checks": [{"check": d, "passed": bool(ok)} for d, ok in ck], "checks_passed": bool(passed),
+         "targets": [{"target": d, "met": bool(ok)} for d, ok in tg],
          "elapsed_seconds": elapsed}, indent=1, default=float))
     return passed
 
@@ -589,8 +616,8 @@ def main(argv=None):
     ap.add_argument("--out", type=Path, default=HERE, help="output directory (default: reports/)")
     ap.add_argument("--problems", help="comma-separated suite names (default: all state-constrained ones)")
     ap.add_argument("--states", type=int, help="random states per problem (default 10000; --quick 300)")
-    ap.add_argument("--samples", type=int, help="build --samples (default 2000, 500 from 100 units; "
-                                                "--quick 100)")
+    ap.add_argument("--samples", type=int, help="build --samples (default 2000, 300 for more than 4 "
+                                                "states; --quick 100)")
     ap.add_argument("--weights", help="comma-separated soft weights (default 10,1e3,1e5)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the evaluation states (default 1)")
     args = ap.parse_args(argv)
@@ -621,7 +648,9 @@ def main(argv=None):
             X, U_hard, infeasible, kkt = feasible_states(problem, lo, hi, k, args.seed)
             X_path = Path(tmp) / f"{name}_X.npy"
             np.save(X_path, X)
-            samples = args.samples or (100 if args.quick else 2000 if qp.nu < 40 else 500)
+            # the build checks every vertex of the box besides the samples: 2^12 of them on the
+            # 12-state problems, which dominate its time there, so fewer random samples suffice
+            samples = args.samples or (100 if args.quick else 2000 if problem.n <= 4 else 300)
             r = {"name": name, "variables": int(qp.nu), "units": None, "states": int(X.shape[0]),
                  "infeasible": infeasible, "hard_kkt_residual_max": kkt,
                  "box": [lo.tolist(), hi.tolist()]}

@@ -33,10 +33,10 @@ def test_quick_report_is_written_and_sound(tmp_path):
 
     assert code == 0
     assert "## Route 1: the hard MPC, certified state by state" in md
-    assert "| problem | units / variables | build samples |" in md
+    assert "| problem | units / variables | build states (vertices + random) |" in md
     assert "## Route 2: the soft MPC, certified a priori" in md
     assert "## The two routes side by side" in md
-    assert "| double_integrator_velocity | 20 / 10 |" in md
+    assert "| double_integrator_velocity | 20 / 10 | 4 + 100 |" in md
     assert "**All passed**" in md and "**FAIL**" not in md
 
     assert doc["checks_passed"] is True

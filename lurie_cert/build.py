@@ -2,7 +2,7 @@
 
 ``build_network`` is the pipeline behind ``lurie-cert build``:
 
-1. the merged implicit network (DESIGN-NOTES §3) under each candidate row
+1. the merged implicit network (docs/design-notes.md §3) under each candidate row
    scaling (§4): Jacobi, and the minimum-condition-number scaling centred
    arithmetically (best for K = 0) or geometrically (best for the optimal
    gain, :mod:`lurie_cert.spectral`);
@@ -14,7 +14,7 @@
 4. the work each candidate actually needs on sampled states, with the
    verified polish (:mod:`lurie_cert.polish`) on a few schedules: the gain
    that certifies fastest is not the one that identifies the active set
-   fastest (DESIGN-NOTES §8), and every candidate is sound, so the cheapest
+   fastest (docs/design-notes.md §8), and every candidate is sound, so the cheapest
    is kept;
 5. a check of the chosen network against the exact MPC on sampled states:
    every reported bound must hold, or nothing is built.
@@ -31,7 +31,7 @@ from .errors import InputError, NotCertifiable
 from .netfile import BuiltNetwork, PolishSchedule
 from .network import implicit_network, obstruction
 
-__all__ = ["build_network", "synthesize_network", "BuildResult", "SCHEDULES"]
+__all__ = ["build_network", "synthesize_network", "BuildResult", "NetworkSynthesis", "SCHEDULES"]
 
 # Polish schedules tried on the samples: (first layer, every, active-set steps).  Every
 # candidate is measured with the first; the best three with all of them.
@@ -40,16 +40,51 @@ SCHEDULES = (PolishSchedule(1, 1, 8), PolishSchedule(1, 1, 4), PolishSchedule(2,
 _SIMD = 4  # a layer runs over SIMD lanes of states; the polish is scalar
 
 
+_SCALING_NAMES = {"none": "none", "jacobi": "jacobi", "auto": "min-condition (geometric)"}
+
+
+@dataclass(frozen=True)
+class NetworkSynthesis:
+    """Outcome of :func:`synthesize_network`: the network (named by the scaling it uses) and its gain.
+
+    Attributes
+    ----------
+    net : ImplicitNetwork
+        ``net.scaling`` names the scaling actually used (``none``, ``jacobi``,
+        ``min-condition (geometric)``).
+    synthesis : Synthesis
+        The gain, its certificate (may be uncertified) and the lower bound.
+    """
+
+    net: object
+    synthesis: object
+
+    @property
+    def certified(self) -> bool:
+        return bool(self.synthesis.certified)
+
+    @property
+    def gain(self):
+        return np.asarray(self.synthesis.gain)
+
+    def summary(self) -> str:
+        return (f"{self.net.formulation} formulation, {self.net.scaling} scaling\n" + self.synthesis.summary())
+
+    def to_json(self) -> dict:
+        return {**self.synthesis.to_json(), "scaling": self.net.scaling,
+                "scale": np.asarray(self.net.scale).tolist(), "formulation": self.net.formulation}
+
+
 def synthesize_network(problem, *, formulation="merged", scaling="auto", structure="full",
-                       multiplier="circle", fir_order=1, progress=None):
+                       multiplier="circle", fir_order=1, progress=None) -> NetworkSynthesis:
     """Fastest certified gain for the network of ``problem``, over the candidate scalings.
 
     ``scaling="auto"`` tries Jacobi and the minimum-condition-number scaling
     (centred geometrically, which suits a synthesised gain;
     :mod:`lurie_cert.spectral`) and keeps the faster certified rate, Jacobi
     on ties, so it is never worse than Jacobi.  Raises
-    :class:`NotCertifiable` where no certificate can exist.  Returns
-    ``(name, net, synthesis)``; the synthesis may be uncertified.
+    :class:`NotCertifiable` where no certificate can exist.  Returns a
+    :class:`NetworkSynthesis`; the synthesis may be uncertified.
     """
     from .synthesize import synthesize_gain
 
@@ -57,13 +92,14 @@ def synthesize_network(problem, *, formulation="merged", scaling="auto", structu
     best = None
     for name in names:
         net = implicit_network(problem, formulation=formulation, scaling=name, centring="geometric")
+        net = net.with_scale(net.scale, _SCALING_NAMES.get(name, name))
         obs = obstruction(net)
         if obs is not None:
             raise NotCertifiable(obs.reason)
         syn = synthesize_gain(net.D, structure=structure, multiplier=multiplier, fir_order=fir_order,
                               progress=progress)
-        if best is None or (syn.certified and (not best[2].certified or syn.rate < best[2].rate - 1e-9)):
-            best = (name, net, syn)
+        if best is None or (syn.certified and (not best.certified or syn.rate < best.synthesis.rate - 1e-9)):
+            best = NetworkSynthesis(net, syn)
     return best
 
 
@@ -207,7 +243,7 @@ _MEASURE_CAP = 4096  # layers run on the samples to measure a network without a 
 def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say):
     """A network without a convergence certificate: every evaluation is certified at run time.
 
-    No slope-class certificate can exist here (``obs``: DESIGN-NOTES §2).
+    No slope-class certificate can exist here (``obs``: docs/design-notes.md §2).
     The network is the K = 0 unrolling with the unit scaling that puts the
     spectrum of ``I - D`` in [0, 1] (its layer map is then averaged and its
     iterates converge, without a rate); the polish certifies each state by
@@ -327,10 +363,10 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
         work and the check against the exact MPC.
     soft : float, optional
         Make the state (and other general) bounds soft, penalised by
-        ``soft * s²`` (:func:`lurie_cert.mpc.soften`): the network is then
+        ``soft * s²`` (``lurie_cert.mpc.soften``): the network is then
         that of the soft MPC, with a global certificate where one exists,
         and the result reports a certified bound on the constraint
-        violation over the box (:func:`soft_violation_bound`).
+        violation over the box (``soft_violation_bound`` in this module).
     cache_samples : int, optional
         Other random states whose optimal active sets fill the active-set
         cache (:class:`lurie_cert.polish.ActiveSetCache`; default
@@ -345,7 +381,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     """
     from .exact import fixed_point, solve_exact
     from .fasteval import evaluate_batch
-    from .network import unroll
+    from .network import layer_map
     from .polish import ActiveSetCache, unit_pattern
 
     say = progress or (lambda s: None)
@@ -360,7 +396,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
         hard = problem
         problem, n_soft = soften(problem, soft)
         if n_soft == 0:
-            raise InputError("--soft: the problem has no state or general bounds to soften")
+            raise InputError("soft constraints: the problem has no state or general bounds to soften")
         say(f"build: {n_soft} bounds made soft (weight {soft:g}); bounding their violation over the box")
         bound, detail = soft_violation_bound(hard, soft, box_lo, box_hi)
         soft_info = {"weight": float(soft), "softened_bounds": int(n_soft), "violation_bound": bound, **detail}
@@ -403,15 +439,23 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
                            "lower_bound": lb, "depth": int(bound.depth),
                            "layer_cost": _layer_cost(net.n_units, K)}, base, {}))
 
+    firsts = sorted({sched.first for sched in SCHEDULES})
+
     def measure(info, base, caches, sched):
         net, K = base.net, base.gain
         if n_cache and sched.first not in caches:
-            Vg = unroll(net, Xc, depth=sched.first, gain=K).V
-            caches[sched.first] = ActiveSetCache.from_samples(net, unit_pattern(Vg, *net.thresholds(Xc)),
-                                                              optimal)
+            # the guesses at the schedules' first layers, continuing one run as far as needed
+            run = caches.setdefault("run", {"step": layer_map(net, Xc, gain=K), "j": 0,
+                                            "V": np.zeros((Xc.shape[0], net.n_units)), "patterns": {}})
+            while run["j"] < sched.first:
+                run["V"] = run["step"](run["V"])
+                run["j"] += 1
+                if run["j"] in firsts:
+                    run["patterns"][run["j"]] = unit_pattern(run["V"], run["step"].lo, run["step"].hi)
+            caches[sched.first] = ActiveSetCache.from_samples(net, run["patterns"][sched.first], optimal)
         cand = replace(base, polish=sched, cache=caches.get(sched.first))
-        res = evaluate_batch(cand, X)
-        err = np.abs(res.U - U_star).max(axis=1)
+        res = evaluate_batch(cand, X[measure_rows])  # the work on random states; the box's vertices
+        err = np.abs(res.U - U_star[measure_rows]).max(axis=1)  # are checked once, for the choice
         row = {**info, "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps",
                "cached_sets": 0 if cand.cache is None else cand.cache.n_sets,
                "layers_mean": float(res.layers.mean()), "layers_max": int(res.layers.max()),
@@ -424,7 +468,11 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
             ok_rows.append((row, cand, res, err))
         return row["work"] if row["uncertified"] == 0 else np.inf
 
-    say("build: measuring the work of each candidate on the sampled states")
+    n_vert = vertices.shape[0]
+    measure_rows = np.arange(n_vert, n_vert + min(int(check_samples), 1000))
+    if measure_rows.size == 0:
+        measure_rows = np.arange(X.shape[0])
+    say(f"build: measuring the work of each candidate on {measure_rows.size} sampled states")
     first = [measure(info, base, caches, SCHEDULES[0]) for info, base, caches in bases]
     for i in np.argsort(first)[:3]:
         info, base, caches = bases[i]
@@ -440,6 +488,8 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     best = min(near, key=lambda r: (r[0]["work"], r[0]["depth"] * r[0]["layer_cost"]))
     least = min(r[0]["work"] for r in ok_rows)
     row, built, res, err = best
+    res = evaluate_batch(built, X)  # the chosen network on every sampled state and vertex
+    err = np.abs(res.U - U_star).max(axis=1)
     fastest = min((r for r in rows if r.get("certified")), key=lambda r: r["rate"])
     why = (f"the least measured work on the sampled states ({row['work']:.0f} multiply-adds per state; "
            f"{least:.0f} for the cheapest candidate of any worst case) among the candidates whose "

@@ -1,7 +1,7 @@
 """Certificates for the unrolled network of an MPC problem.
 
 Global: the error dynamics ``e+ = K e + (I-K) D φ~(e)`` with φ~ slope
-restricted in [0, 1] (DESIGN-NOTES §1), certified by
+restricted in [0, 1] (docs/design-notes.md §1), certified by
 :func:`lurie_cert.certify.certify_rate` over the whole slope class.  Where
 ``D`` has an eigenvalue 1 no global certificate can exist (§2) and we say
 why instead.
@@ -122,18 +122,17 @@ def _system(K, D):
     return LurieSystem.from_network_error(K, D)
 
 
-def _gain(gain, p, parse_gain):
+def _gain(gain, p):
     if gain is None:
         return np.zeros((p, p))
-    if isinstance(gain, str):
-        if parse_gain is None:
-            raise InputError("gain given as text but no parser")
-        return parse_gain(gain, p)
-    return as_gain(gain, p)
+    try:
+        return as_gain(gain, p)
+    except InputError as exc:
+        raise InputError(f"{exc} (the network has {p} units)") from None
 
 
 #: ``scaling="auto"`` of certify_network: the candidates, by resolved name.
-#: K = 0 and K = k I certify best with the arithmetic centring (DESIGN-NOTES §4).
+#: K = 0 and K = k I certify best with the arithmetic centring (docs/design-notes.md §4).
 _AUTO = (("jacobi", "jacobi", "arithmetic"), ("min-condition (arithmetic)", "auto", "arithmetic"))
 
 
@@ -161,15 +160,15 @@ def _candidates(problem, formulation, scaling, gain):
 
 def certify_network(problem, *, gain=None, multiplier="circle", fir_order=1,
                            formulation="merged", scaling="auto", solver="auto", progress=None,
-                           parse_gain=None, states=None, time_budget=60.0):
+                           states=None, time_budget=60.0):
     """Certify the unrolled network of ``problem`` with gain ``gain``.
 
     Parameters
     ----------
     problem : MPCProblem or QP
     gain : None, number, array, str or GainFile
-        None: K = 0; a number k: K = k I; an array: K itself; a string is
-        passed to ``parse_gain``.  A :class:`lurie_cert.gainfile.GainFile`
+        None: K = 0; a number k: K = k I; a vector: diag(K); a matrix: K
+        itself.  A :class:`lurie_cert.gainfile.GainFile`
         carries its network: its formulation and scaling vector are used
         (``formulation`` and ``scaling`` are ignored), and a gain made for
         another problem or unit count is refused (:class:`InputError`).
@@ -193,18 +192,17 @@ def certify_network(problem, *, gain=None, multiplier="circle", fir_order=1,
     best = None
     for net, K in _candidates(problem, formulation, scaling, gain):
         label = net.scaling
-        K = _gain(gain, net.n_units, parse_gain) if K is None else K
+        K = _gain(gain, net.n_units) if K is None else K
         obs = obstruction(net)
         if obs is not None:
-            state_dep = np.abs(net.lox).max(initial=0) > 0 or np.abs(net.hix).max(initial=0) > 0
-            if state_dep and net.formulation == "merged":
+            if net.state_dependent and net.formulation == "merged":
                 from .gainfile import GainFile
 
                 if scaling == "auto" and not isinstance(gain, GainFile):
                     # the network build uses here: lambda_max(I - D) = 1
                     net = implicit_network(problem, formulation=formulation, scaling="auto")
                     net = net.with_scale(net.scale, "lambda_max-normalised (no certificate exists)")
-                    K = _gain(gain, net.n_units, parse_gain)
+                    K = _gain(gain, net.n_units)
                 return regional_certificate(problem, net, K, obs, solver=solver, states=states,
                                             scaling_label=net.scaling, progress=progress,
                                             time_budget=time_budget)

@@ -18,7 +18,7 @@ Recht & Packard 2016, Theorem 4).  The multiplier only changes ``W`` and
 the filter; circle and Zames-Falb are blocks added to ``W``.  Certification
 and synthesis both build (LMI) through :func:`lmi_expression` (Schur form,
 linear in ``P`` and ``P [A B]``, no ``X' P X`` product for CVXPY to expand;
-DESIGN-NOTES section 6) and verify it through :func:`dissipation_matrix`.
+docs/design-notes.md §6) and verify it through :func:`dissipation_matrix`.
 
 Notation per channel ``i`` (slope in ``[m, L]``, ``phi(0) = 0`` after the
 shift to the fixed point):
@@ -36,7 +36,7 @@ Circle / sector block (pointwise, diagonal ``T >= 0``)::
 
 It holds for differences of two trajectories too (the slope condition is
 incremental), so the circle certificate is incremental: a contraction in the
-``P``-norm (DESIGN-NOTES section 5).
+``P``-norm (docs/design-notes.md §5).
 
 Zames-Falb FIR block of order ``l`` (one multiplier per channel, non-odd,
 slope-restricted; discrete Zames-Falb, Willems & Brockett 1968; rho-weighted
@@ -73,7 +73,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
 
 from .errors import InputError
 
@@ -197,6 +196,12 @@ def multiplier_maps(C, D, slope, order):
     Eq = np.zeros((n_ch, nz))
     Eq[:, :n_x] = -m * C
     Eq[:, n_aug:] = I - m * D
+    if order == 0:
+        # the circle multiplier: small dense maps, and no scipy on the deployment path (network files
+        # re-check their circle certificate on load)
+        return MultiplierMaps(n_x, n_ch, 0, Ep, Eq, (), (), np.zeros((0, n_aug)), np.zeros((0, n_ch)))
+    import scipy.sparse as sp
+
     # psi = (p_{k-1}, ..., p_{k-l}, q_{k-1}, ..., q_{k-l}), a shift register.
     Sp, Sq = [], []
     F = np.zeros((n_psi, n_aug))
@@ -378,7 +383,13 @@ def supply_matrix(coeffs, maps):
     (nz, nz) ndarray
     """
     def sym(E1, E2, v):
-        X = (E1.T @ sp.diags(v) @ E2).toarray()
+        if isinstance(E1, np.ndarray) and isinstance(E2, np.ndarray):
+            X = (E1.T * np.asarray(v)) @ E2
+        else:
+            import scipy.sparse as sp
+
+            X = (E1.T @ sp.diags(v) @ E2)
+            X = X.toarray() if hasattr(X, "toarray") else np.asarray(X)
         return 0.5 * (X + X.T)
 
     if not maps.order:
@@ -396,7 +407,7 @@ def lmi_expression(P, PAB, W, rho2, n_ch):
     It is ``>= 0`` exactly when (LMI) holds (given ``P > 0``) and it is linear
     in ``P``, in ``P [A B]`` and in ``W``.  Certification passes
     ``PAB = P @ [A_hat, B_hat]``; synthesis passes its change of variables
-    (``Z = P K``, DESIGN-NOTES section 5).
+    (``Z = P K``, docs/design-notes.md §5).
 
     Parameters
     ----------

@@ -6,7 +6,7 @@ from ..errors import InputError
 from ..io import load_problem, read_table_file
 from ..verify import SCHEMA
 from . import Outcome
-from ._common import add_json, gain_option, parse_gain, progress_printer
+from ._common import add_json, add_soft, soft_problem, gain_option, gain_value, progress_printer
 
 
 def add_certificate_options(p, *, gain=True):
@@ -15,14 +15,16 @@ def add_certificate_options(p, *, gain=True):
                                       "'synthesize --out' (which carries its formulation and row scaling: "
                                       "--scaling is then ignored) or a bare .npy/.csv matrix (certified "
                                       "under --scaling) (default 0)")
-    p.add_argument("--multiplier", choices=("circle", "zames-falb"), default="circle")
+    p.add_argument("--multiplier", choices=("circle", "zames-falb"), default="circle",
+                   help="circle criterion, or Zames-Falb FIR multipliers on top of it (default: circle)")
     p.add_argument("--fir-order", type=int, default=1, metavar="L", help="Zames-Falb FIR lags (default 1)")
     # defaults None: a gain file's own formulation and scaling win, and we can say so
     p.add_argument("--formulation", choices=("paper", "merged"), default=None, help="(default merged)")
     p.add_argument("--scaling", choices=("none", "jacobi", "auto"), default=None,
                    help="row scaling of the units (default auto: Jacobi and the minimum-condition "
                         "scaling, the better kept; never worse than jacobi)")
-    p.add_argument("--solver", choices=("auto", "clarabel", "scs"), default="auto")
+    p.add_argument("--solver", choices=("auto", "clarabel", "scs"), default="auto",
+                   help="SDP solver where no closed form applies (default: auto, Clarabel up to 16 units)")
 
 
 def register(sub):
@@ -31,6 +33,7 @@ def register(sub):
         description="Certify the rate of the error dynamics e+ = K e + (I-K) D phi(e) of the unrolled "
                     "network of PROBLEM, or of the general Lurie system in LURIE.toml ([lurie] table).")
     p.add_argument("target", metavar="PROBLEM|LURIE.toml")
+    add_soft(p)
     add_certificate_options(p)
     p.add_argument("--state-box", metavar="lo:hi,lo:hi,...",
                    help="states sampled for the local certificates of state-constrained problems "
@@ -67,7 +70,7 @@ def run(args):
                                "slope": [float(v) for v in system.slope]}})
         return Outcome(0 if cert.certified else 1, out,
                        cert.summary() + f"\nsimulated worst decay (random slope-restricted channels): {sim:.6g}")
-    problem = load_problem(args.target)
+    problem = soft_problem(load_problem(args.target), args.soft)
     from ..certify_network import certify_network
     from ..gainfile import GainFile
 
@@ -80,6 +83,8 @@ def run(args):
         lo, hi = parse_box(args.state_box, problem.n)
         states = np.random.default_rng(0).uniform(lo, hi, size=(300, problem.n))
     gain = gain_option(args.gain)
+    if not isinstance(gain, GainFile):
+        gain = gain_value(gain)
     formulation = args.formulation or "merged"
     scaling = args.scaling or "auto"
     note = None
@@ -99,11 +104,15 @@ def run(args):
                 "was made for (synthesize --out K.npz writes a gain file that carries it)")
     res = certify_network(problem, gain=gain, states=states, multiplier=args.multiplier,
                           fir_order=_fir(args), formulation=formulation, scaling=scaling,
-                          solver=args.solver, progress=progress, parse_gain=parse_gain,
+                          solver=args.solver, progress=progress,
                           time_budget=args.time_budget)
     if note:
         res = replace(res, extra={**res.extra, "gain_note": note})
     result, text = res.to_json(), res.summary()
+    if args.soft is not None:
+        result["soft"] = {"weight": args.soft}
+        text = (f"for the MPC with SOFT state bounds (weight {args.soft:g} s^2; build --soft bounds the "
+                f"violation)\n") + text
     result["gain_source"] = ("gain file" if isinstance(gain, GainFile) else "none (K = 0)" if gain is None
                              else "number" if _is_number(gain) else "matrix")
     system = getattr(res.certificate, "system", None)

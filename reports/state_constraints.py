@@ -127,11 +127,25 @@ def evaluate(net, X_path, tmp, tag, *, fallback=False):
 
 
 def feasible_states(problem, lo, hi, k, seed):
-    """``k`` random states of the box, the hard MPC's exact solution, and the infeasible count."""
-    X = np.random.default_rng(seed).uniform(lo, hi, size=(k, lo.size))
-    sol = solve_exact(as_qp(problem), X, raise_infeasible=False)
-    ok = np.asarray(sol.feasible, bool)
-    return X[ok], np.asarray(sol.u)[ok], int(np.count_nonzero(~ok)), float(np.max(sol.kkt_residual[ok]))
+    """``k`` random feasible states of the box (uniform, the infeasible ones redrawn).
+
+    Returns the states, the hard MPC's exact solution there, the count of
+    drawn states where the hard MPC was infeasible, and the largest KKT residual.
+    """
+    rng = np.random.default_rng(seed)
+    qp = as_qp(problem)
+    Xs, Us, kkt, infeasible = [], [], 0.0, 0
+    while sum(x.shape[0] for x in Xs) < k:
+        X = rng.uniform(lo, hi, size=(k, lo.size))
+        sol = solve_exact(qp, X, raise_infeasible=False)
+        ok = np.asarray(sol.feasible, bool)
+        infeasible += int(np.count_nonzero(~ok))
+        if not ok.any() and infeasible > 100 * k:
+            raise RuntimeError(f"{k} feasible states: the hard MPC is infeasible almost everywhere in the box")
+        Xs.append(X[ok])
+        Us.append(np.asarray(sol.u)[ok])
+        kkt = max(kkt, float(np.max(sol.kkt_residual[ok], initial=0.0)))
+    return np.vstack(Xs)[:k], np.vstack(Us)[:k], infeasible, kkt
 
 
 def predicted_violation(problem, X, U):
@@ -182,6 +196,94 @@ def condition_number(D):
 
 
 # ---------------------------------------------------------------------------------------------
+# DAQP, the reference: its own C timer on the same states
+
+
+def daqp_data(qp):
+    """The QP ``min u'Hu + 2(Fx)'u, G u <= S_u x + w`` in DAQP's form, simple bounds apart.
+
+    DAQP solves ``min 1/2 u'(2H)u + (2Fx)'u`` subject to simple bounds on the
+    first variables and two-sided general rows.  The rows ``±u_k <= w`` go to
+    the simple bounds (:func:`lurie_cert.mpc._simple_bound_rows`, the rule
+    :func:`lurie_cert.mpc.soften` uses), and the two sides ``g u <= a``,
+    ``-c g u <= b`` of a general bound are paired into one row
+    ``-b / c <= g u <= a``, so DAQP sees each state bound once, as a user
+    would write it.  Returns a function ``x -> (f, bupper, blower)`` and the
+    fixed ``(2H, A)``.
+    """
+    from lurie_cert.mpc import _simple_bound_rows
+
+    G, S, w = np.asarray(qp.G), np.asarray(qp.S_u), np.asarray(qp.w)
+    H, F, nu = np.asarray(qp.H), np.asarray(qp.F), int(qp.nu)
+    simple = _simple_bound_rows(qp)
+    rs = np.flatnonzero(simple)
+    col = np.argmax(np.abs(G[rs]), axis=1)
+    sgn = G[rs, col]
+    gen = np.flatnonzero(~simple & np.any(G != 0, axis=1))
+    dirs = G[gen] / np.linalg.norm(G[gen], axis=1, keepdims=True) if gen.size else G[gen]
+    used, upper, lower, scale = set(), [], [], []
+    for i in range(gen.size):
+        if i in used:
+            continue
+        used.add(i)
+        j = next((j for j in range(i + 1, gen.size)
+                  if j not in used and np.abs(dirs[i] + dirs[j]).max() <= 1e-10), None)
+        upper.append(gen[i])
+        lower.append(-1 if j is None else gen[j])
+        scale.append(1.0 if j is None else np.linalg.norm(G[gen[j]]) / np.linalg.norm(G[gen[i]]))
+        if j is not None:
+            used.add(j)
+    upper, lower, scale = np.array(upper, int), np.array(lower, int), np.array(scale)
+    A = G[upper] if upper.size else np.zeros((0, nu))
+    up, dn = sgn > 0, sgn < 0
+
+    def data(x):
+        b = S @ x + w
+        ub, lb = np.full(nu, 1e30), np.full(nu, -1e30)  # DAQP's infinity is 1e30
+        np.minimum.at(ub, col[up], b[rs[up]])
+        np.maximum.at(lb, col[dn], -b[rs[dn]])
+        gl = np.where(lower >= 0, -b[np.maximum(lower, 0)] / scale, -1e30)
+        return 2 * F @ x, np.concatenate([ub, b[upper]]), np.concatenate([lb, gl])
+
+    return data, 2 * H, A
+
+
+def daqp_times(qp, X, U_ref, m):
+    """DAQP on every state of ``X``, cold: its own timer ``info["solve_time"]`` per state.
+
+    One ``daqp.Model`` (workspace set up once, as a deployment would), then
+    per state ``update`` of the linear term and the bounds with the working
+    set reset (``sense`` zero: a cold start, no warm start from the previous
+    state) and ``solve``.  ``solve_time`` is DAQP's internal C timer: the
+    solve alone, without the Python call or the update.  Returns the times
+    (s), the first-move error against ``U_ref`` and the count of exit flags
+    other than 1 (optimal).
+    """
+    import daqp
+    from ctypes import c_int
+
+    data, H2, A = daqp_data(qp)
+    f, bu, bl = data(X[0])
+    sense = np.zeros(bu.size, dtype=c_int)
+    model = daqp.Model()
+    model.setup(H2, f, A, bu, bl, sense.copy())
+    t, err, bad = np.empty(X.shape[0]), np.empty(X.shape[0]), 0
+    for i, x in enumerate(X):
+        f, bu, bl = data(x)
+        model.update(f=f, bupper=bu, blower=bl, sense=sense.copy())
+        u, _, flag, info = model.solve()
+        t[i], err[i] = info["solve_time"], np.abs(np.asarray(u)[:m] - U_ref[i, :m]).max()
+        bad += int(flag != 1)
+    return t, err, bad
+
+
+def daqp_summary(t, err, bad):
+    return {"us_mean": 1e6 * float(t.mean()), "us_median": 1e6 * float(np.median(t)),
+            "us_p99": 1e6 * float(np.quantile(t, 0.99)), "us_max": 1e6 * float(t.max()),
+            "error_max": float(err.max()), "not_optimal": int(bad)}
+
+
+# ---------------------------------------------------------------------------------------------
 # the two routes
 
 
@@ -228,6 +330,8 @@ def route1(name, path, m, lo, hi, X, X_path, U_hard, samples, tmp, say):
         "fallback_above_1e-9_by_method": {k: int(np.count_nonzero((rel > FALLBACK_TOL) & (method_f == k)))
                                           for k in ("network", "polished", "exact")},
         "curve_layers": curve_L.tolist(), "curve_certified": curve,
+        "us_per_state": 1e6 * t_eval / X.shape[0], "us_per_state_fallback": 1e6 * t_fb / X.shape[0],
+        "error_max_fallback": float(np.abs(Uf - u_star).max()),
     })
     say(f"  route 1: cap {cap}, {100 * row['certified_share']:.2f}% certified, "
         f"{100 * row['polished_share']:.1f}% polished, layers mean {row['layers_mean']:.2f} max "
@@ -255,6 +359,7 @@ def route2(name, path, problem, lo, hi, X, X_path, U_hard, weight, samples, gap_
     code_e, e, t_eval, U, layers, bound, _ = evaluate(net, X_path, tmp, f"{name}_soft_{weight:g}")
     err = np.abs(U - U_soft[:, :m]).max(axis=1)
     sf = b["soft"]
+    t_daqp, err_daqp, bad_daqp = daqp_times(soft_qp, X, U_soft, m)
     row.update({
         "units": int(b["units"]), "variables": int(soft_qp.nu), "softened_bounds": int(sf["softened_bounds"]),
         "certified": bool(b["certified"]), "rate": b["rate"], "lower_bound": b["lower_bound"],
@@ -275,6 +380,7 @@ def route2(name, path, problem, lo, hi, X, X_path, U_hard, weight, samples, gap_
         "violation_unsound": int(np.count_nonzero(viol > sf["violation_bound"])),
         "violation_unsound_vertexwise": int(np.count_nonzero(viol > np.sqrt(gap_vertex / weight))),
         "soft_kkt_residual_max": float(np.max(sol.kkt_residual)),
+        "us_per_state": 1e6 * t_eval / X.shape[0], "daqp_soft": daqp_summary(t_daqp, err_daqp, bad_daqp),
     })
     say(f"  route 2, weight {weight:g}: depth {row['depth']} (rate {row['rate']:.6g}, cond "
         f"{row['condition']:.3g}), violation bound {row['violation_bound']:.3g} (vertex-wise "
@@ -349,6 +455,8 @@ def write_report(out_dir, results, config, figures, elapsed):
     cmd = "python reports/state_constraints.py" + (" --quick" if config["quick"] else "")
     if config["argv"]:
         cmd = "python reports/state_constraints.py " + " ".join(config["argv"])
+    if config.get("runs"):  # several runs side by side, then --combine
+        cmd = "`, `".join(config["runs"]) + "` side by side, then `python reports/state_constraints.py --combine DIR..."
     L = ["# State-constrained MPC: hard constraints with run-time certificates, or soft constraints "
          "with a certified depth", "",
          f"Generated by `{cmd}` ({elapsed / 60:.1f} min on this machine, 2 shared cores, one BLAS "
@@ -609,6 +717,29 @@ def make_figures(out_dir, results):
 # ---------------------------------------------------------------------------------------------
 
 
+def combine(dirs, out_dir):
+    """One report from several runs' JSON (same states, seed, weights; disjoint problems)."""
+    docs = [json.loads((Path(d) / "state_constraints.json").read_text()) for d in dirs]
+    keys = ("states", "seed", "weights", "tol", "quick")
+    for d, doc in zip(dirs[1:], docs[1:]):
+        if any(doc["config"][k] != docs[0]["config"][k] for k in keys):
+            raise SystemExit(f"{d}: run with other {', '.join(keys)} than {dirs[0]}")
+    order = {n: i for i, n in enumerate(PROBLEMS)}
+    results = sorted((r for doc in docs for r in doc["results"]), key=lambda r: order.get(r["name"], 99))
+    names = [r["name"] for r in results]
+    if len(set(names)) != len(names):
+        raise SystemExit(f"a problem appears in more than one run: {names}")
+    config = dict(docs[0]["config"], problems=names, discussion=DISCUSSION,
+                  runs=[" ".join(["python reports/state_constraints.py"] + doc["config"]["argv"])
+                        for doc in docs],
+                  skipped=[s for doc in docs for s in doc["config"].get("skipped") or []])
+    out_dir.mkdir(parents=True, exist_ok=True)
+    figures = make_figures(out_dir, results)
+    passed = write_report(out_dir, results, config, figures,
+                          max(doc["elapsed_seconds"] for doc in docs))
+    return 0 if passed else 1
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true",
@@ -620,7 +751,12 @@ def main(argv=None):
                                                 "states; --quick 100)")
     ap.add_argument("--weights", help="comma-separated soft weights (default 10,1e3,1e5)")
     ap.add_argument("--seed", type=int, default=1, help="seed of the evaluation states (default 1)")
+    ap.add_argument("--combine", nargs="+", type=Path, metavar="DIR",
+                    help="write one report into --out from the state_constraints.json of earlier runs "
+                         "(each with its own --problems, run side by side); runs nothing")
     args = ap.parse_args(argv)
+    if args.combine:
+        return combine(args.combine, args.out)
     names = (args.problems.split(",") if args.problems else
              ["double_integrator_velocity"] if args.quick else list(PROBLEMS))
     k = args.states or (300 if args.quick else 10000)
@@ -654,6 +790,9 @@ def main(argv=None):
             r = {"name": name, "variables": int(qp.nu), "units": None, "states": int(X.shape[0]),
                  "infeasible": infeasible, "hard_kkt_residual_max": kkt,
                  "box": [lo.tolist(), hi.tolist()]}
+            r["daqp_hard"] = daqp_summary(*daqp_times(qp, X, U_hard, problem.m))
+            say(f"  DAQP (hard MPC, its C timer): median {r['daqp_hard']['us_median']:.3g} us, mean "
+                f"{r['daqp_hard']['us_mean']:.3g} us per state, max error {r['daqp_hard']['error_max']:.2g}")
             r["route1"] = route1(name, path, problem.m, lo, hi, X, X_path, U_hard, samples, tmp, say)
             r["units"] = r["route1"].get("units")
             gap, fmax = vertexwise_violation_gap(problem, lo, hi)

@@ -428,25 +428,86 @@ def checks(results):
     return out
 
 
+#: the problems issue 8's "Done when" names (the suite has two more state-constrained ones)
+ISSUE_PROBLEMS = ("afti16_pitch", "masses_position", "quadcopter", "double_integrator_state")
+
+
+def depth_label(r1):
+    """Route 1's depth, labelled as what it is: a certified depth or a cap measured on samples."""
+    return f"{r1['cap']} ({'certified' if r1['claim'] == 'certified' else 'measured cap, not a bound'})"
+
+
 def targets(results):
-    """Issue 8's "Done when" for route 1 and route 2, each ``(description, met)``."""
+    """Issue 8's "Done when", item by item, each ``(description, met)`` (``met`` None: not checked here)."""
     out = []
+    have = {r["name"]: r for r in results}
+    for n in ISSUE_PROBLEMS:
+        if n not in have:
+            out.append((f"{n}: not run in this report", None))
     for r in results:
         n, r1 = r["name"], r.get("route1", {})
+        n = n if n in ISSUE_PROBLEMS else f"{n} (not in the issue's list)"
         built = r1.get("build_exit") == 0
-        out.append((f"{n}: `build` succeeds (exit {r1.get('build_exit')}, status {r1.get('build_status')})", built))
+        out.append((f"{n}: `build` succeeds (exit {r1.get('build_exit')}, status {r1.get('build_status')}, "
+                    f"depth {depth_label(r1) if built else '-'})", built))
         if built:
-            out.append((f"{n}: at least 99% of the states certified at tol 1e-6 within the cap "
-                        f"({100 * r1['certified_share']:.2f}%)", r1["certified_share"] >= 0.99))
-            out.append((f"{n}: no state with a reported bound below its actual error ({r1['unsound']})",
-                        r1["unsound"] == 0))
-            out.append((f"{n}: with `--fallback exact` every state correct to 1e-9 relative to max(1, |u|) "
-                        f"(worst {r1['fallback_rel_error_max']:.2g}; {r1['fallback_above_1e-9']} above)",
-                        r1["fallback_above_1e-9"] == 0))
+            short = r1["uncertified"] - int(np.floor(0.01 * r1["states"]))
+            out.append((f"{n}: at least 99% of the {r1['states']} states certified at tol 1e-6 within the cap: "
+                        f"{100 * r1['certified_share']:.2f}% ({r1['uncertified']} not"
+                        + (f", {short} too many" if short > 0 else "") + ")", r1["certified_share"] >= 0.99))
+            out.append((f"{n}: no state with a reported bound below its actual error against the exact MPC: "
+                        f"{r1['unsound']} such states", r1["unsound"] == 0))
+            out.append((f"{n}: with `--fallback exact` every state correct to 1e-9: largest absolute error "
+                        f"{r1['error_max_fallback']:.2g} (relative to max(1, |u*|): "
+                        f"{r1['fallback_rel_error_max']:.2g}, {r1['fallback_above_1e-9']} states above 1e-9)",
+                        r1["error_max_fallback"] <= FALLBACK_TOL))
         ok2 = [s for s in r.get("route2", []) if s.get("build_exit") == 0]
-        out.append((f"{n}: the soft formulation reports its depth and violation bound "
-                    f"({len(ok2)} of {len(r.get('route2', []))} weights built)", bool(ok2)))
+        out.append((f"{n}: the soft formulation reports its depth and its violation bound: "
+                    + ("; ".join(f"W = {s['weight']:g}: depth {s['depth']} "
+                                 f"({'certified' if s['certified'] else 'NOT certified'}), violation bound "
+                                 f"{s['violation_bound']:.3g}" for s in ok2) or "no weight built"),
+                    bool(ok2) and all(s["certified"] for s in ok2)))
+    both = [r["name"] for r in results if r.get("route1", {}).get("build_exit") == 0
+            and any(s.get("build_exit") == 0 for s in r.get("route2", []))]
+    out.append((f"the report compares both routes (side-by-side table below) on {len(both)} problems", bool(both)))
+    out.append(("every regional certificate holds for the network it names, and an adversarial search in "
+                "the tests never finds a slower decay: not checked by this report (it concerns `certify`; "
+                "neither route here uses a regional certificate: route 1 has none, route 2's is global)", None))
     return out
+
+
+def timing_section(results):
+    """Time per state of each route's whole `evaluate` command against DAQP's own C solve time."""
+    L = ["## Time per state, against DAQP's C solve", "",
+         "| problem | DAQP, hard MPC: C solve median / mean / p99 (µs) | route 1: `evaluate` (µs / state) "
+         "| route 1 / DAQP mean | route 1 with `--fallback exact` (µs / state) | route 2 (W): `evaluate` "
+         "(µs / state) | route 2 / DAQP mean (hard) | DAQP, same soft QP: median / mean (µs) |",
+         "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        d, r1 = r.get("daqp_hard"), r.get("route1", {})
+        if d is None:
+            continue
+        a = (f"{r1['us_per_state']:.3g} | {r1['us_per_state'] / d['us_mean']:.2g}x | "
+             f"{r1['us_per_state_fallback']:.3g}" if r1.get("build_exit") == 0 else "- | - | -")
+        rows2 = [s for s in r.get("route2", []) if s.get("build_exit") == 0]
+        b = " | ".join(["<br>".join(f"W = {s['weight']:g}: {s['us_per_state']:.3g}" for s in rows2),
+                        "<br>".join(f"{s['us_per_state'] / d['us_mean']:.2g}x" for s in rows2),
+                        "<br>".join(f"{s['daqp_soft']['us_median']:.3g} / {s['daqp_soft']['us_mean']:.3g}"
+                                    for s in rows2)]) if rows2 else "- | - | -"
+        L.append(f"| {r['name']} | {d['us_median']:.3g} / {d['us_mean']:.3g} / {d['us_p99']:.3g} | {a} | {b} |")
+    L += ["", "Measured in the same run on the same states, one process, one BLAS thread, on 2 cores "
+          "shared with other jobs (so every figure carries scheduling noise; DAQP's maximum is a "
+          "preemption, hence the median and the 99th percentile). **What each figure includes.** The "
+          "network's figure is the whole `lurie-cert evaluate NET.npz --states X.npy --output U.npy "
+          "--report R.csv` command divided by the states: loading and re-checking the network file, the "
+          "layers (C backend), the verified polish, the certificates, and writing the outputs. DAQP's is "
+          "its own C timer (`info[\"solve_time\"]`) alone, cold (working set reset per state), through one "
+          "`daqp.Model` set up once, input bounds as simple bounds and each state bound as one two-sided "
+          "row; it excludes the Python call and the update, so it is the per-QP cost a deployed DAQP "
+          "would pay. Its first move agrees with the exact MPC to "
+          + ", ".join(f"{r['daqp_hard']['error_max']:.1g} ({r['name']})" for r in results if r.get("daqp_hard"))
+          + ". A ratio above 1x means the network is slower than DAQP.", ""]
+    return L
 
 
 def write_report(out_dir, results, config, figures, elapsed):
@@ -462,8 +523,8 @@ def write_report(out_dir, results, config, figures, elapsed):
          f"Generated by `{cmd}` ({elapsed / 60:.1f} min on this machine, 2 shared cores, one BLAS "
          "thread). Every command below ran through the command line, in the script's process. "
          f"States: {config['states']} random states of each problem's `[meta]` box "
-         f"(seed {config['seed']}), those where the hard MPC is feasible (all were, unless the tables "
-         f"say otherwise); tolerance {TOL:g} on the first move, |u0 - u0*|_inf. Exact solutions: "
+         f"(seed {config['seed']}), uniform, redrawn where the hard MPC is infeasible (counted below the "
+         f"route 1 table where any were); the same states for both routes and for DAQP; tolerance {TOL:g} on the first move, |u0 - u0*|_inf. Exact solutions: "
          "`lurie_cert.exact.solve_exact` (active set identified, KKT verified to near machine precision).",
          "",
          "- **Route 1** (hard constraints): `lurie-cert build PROBLEM --tol 1e-6 --state-box BOX "
@@ -480,27 +541,33 @@ def write_report(out_dir, results, config, figures, elapsed):
          "The network computes the soft MPC, not the hard one.",
          ""]
     L += ["## Route 1: the hard MPC, certified state by state", "",
-          "| problem | units / variables | build states (vertices + random) | build s | cap (measured) | certified at 1e-6 "
-          "| polished | layers mean / max | max reported bound | bound < actual error | uncertified "
-          "(at the cap) | `--fallback exact`: max error rel. max(1,abs(u)) | states above 1e-9 |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| problem | units / variables | build states (vertices + random) | build s | depth | certified at 1e-6 "
+          "| certified exact (polished) | layers mean / max | max reported bound | max error vs exact MPC "
+          "| bound < actual error | uncertified (at the cap) | `--fallback exact`: max error (rel. max(1,abs(u))) "
+          "| states above 1e-9 (rel.) |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         r1 = r.get("route1")
         if r1 is None:
             continue
         if r1.get("build_exit") != 0:
             L.append(f"| {r['name']} | {r['units']} / {r['variables']} | {r1['samples']} | "
-                     f"{r1['build_seconds']:.0f} | build failed: {r1.get('build_reason')} |" + " |" * 9)
+                     f"{r1['build_seconds']:.0f} | build failed: {r1.get('build_reason')} |" + " |" * 10)
             continue
         L.append(f"| {r['name']} | {r1['units']} / {r['variables']} | "
                  f"{r1['build_states'] - r1['samples']} + {r1['samples']} | "
-                 f"{r1['build_seconds']:.0f} | {r1['cap']} | {100 * r1['certified_share']:.2f}% | "
+                 f"{r1['build_seconds']:.0f} | {depth_label(r1)} | {100 * r1['certified_share']:.2f}% | "
                  f"{100 * r1['polished_share']:.2f}% | {r1['layers_mean']:.2f} / {r1['layers_max']} | "
-                 f"{fmt(r1['bound_max_certified'])} | {r1['unsound']} | {r1['uncertified']} "
-                 f"({r1['uncertified_at_cap']}) | {fmt(r1['fallback_rel_error_max'])} | "
-                 f"{r1['fallback_above_1e-9']} |")
-    L += ["", "\"certified at 1e-6\": share of the states whose run-time bound is at most 1e-6 within the "
-          "cap (issue 8's target: at least 99%). \"max reported bound\": over the certified states. "
+                 f"{fmt(r1['bound_max_certified'])} | {fmt(r1['error_max'])} | {r1['unsound']} | "
+                 f"{r1['uncertified']} ({r1['uncertified_at_cap']}) | {fmt(r1['error_max_fallback'])} "
+                 f"({fmt(r1['fallback_rel_error_max'])}) | {r1['fallback_above_1e-9']} |")
+    L += ["", "\"depth\": what `build` reports, labelled as it labels it (`claim` in its JSON): with more "
+          "units than variables no certificate can exist and the depth is a cap measured on the build's "
+          "states, not a bound. \"certified at 1e-6\": share of the states whose run-time bound is at "
+          "most 1e-6 within the cap (issue 8's target: at least 99%). \"certified exact\": share whose "
+          "output is the verified KKT polish (the exact optimum, up to its verified residual); the other "
+          "certified states carry a duality-gap bound. \"max reported bound\": over the certified "
+          "states. \"max error vs exact MPC\": over all states, certified or not, without fallback. "
           "\"bound < actual error\": states whose reported bound is below their actual error against "
           "the exact MPC (must be 0). The last two columns are the `--fallback exact` run, in which the "
           "uncertified states are solved exactly: the largest error of any state relative to "
@@ -508,26 +575,29 @@ def write_report(out_dir, results, config, figures, elapsed):
           "by the network's bound alone, not polished, is only guaranteed to within 1e-6).", ""]
     infeas = [r for r in results if r.get("infeasible")]
     if infeas:
-        L += ["States dropped because the hard MPC is infeasible there: "
+        L += ["Drawn states where the hard MPC is infeasible (redrawn, so every problem has its full count): "
               + ", ".join(f"{r['name']} {r['infeasible']}" for r in infeas) + ".", ""]
     L += ["## Route 2: the soft MPC, certified a priori", "",
           "| problem | weight W | units = variables | condition number | certified rate (vertex lower "
-          "bound) | certified depth | layers mean / max (measured) | certified violation bound "
+          "bound) | depth | layers mean / max (measured) | certified exact (polished) | max error vs exact "
+          "soft MPC | bound < actual error | certified violation bound "
           "| vertex-wise bound | max violation (measured) | states violating by > 1e-6 | first move soft - hard, "
-          "max / mean (measured) | bound < actual error |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "max / mean (measured) | network - hard MPC, max (measured) |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         for s in r.get("route2", []):
             if s.get("build_exit") != 0:
                 L.append(f"| {r['name']} | {s['weight']:g} | build failed: {s.get('build_reason')} |"
-                         + " |" * 10)
+                         + " |" * 13)
                 continue
             L.append(f"| {r['name']} | {s['weight']:g} | {s['units']} | {s['condition']:.3g} | "
-                     f"{s['rate']:.6g} ({s['lower_bound']:.6g}) | {s['depth']} | "
-                     f"{s['layers_mean']:.2f} / {s['layers_max']} | {fmt(s['violation_bound'])} | "
+                     f"{s['rate']:.6g} ({s['lower_bound']:.6g}) | {s['depth']} "
+                     f"({'certified, box' if s['certified'] else 'NOT certified'}) | "
+                     f"{s['layers_mean']:.2f} / {s['layers_max']} | {100 * s['polished_share']:.2f}% | "
+                     f"{fmt(s['error_max'])} | {s['unsound']} | {fmt(s['violation_bound'])} | "
                      f"{fmt(s['violation_bound_vertexwise'])} | {fmt(s['violation_max'])} | "
                      f"{100 * s['violating_share']:.1f}% | {fmt(s['first_move_soft_vs_hard_max'])} / "
-                     f"{fmt(s['first_move_soft_vs_hard_mean'])} | {s['unsound']} |")
+                     f"{fmt(s['first_move_soft_vs_hard_mean'])} | {fmt(s['first_move_net_vs_hard_max'])} |")
     L += ["", "\"condition number\": of the scaled unit Gram matrix I - D of the network built (its "
           "scaling is the one `build` chose); the optimal gain's certified rate is (sqrt(c) - 1)/(sqrt(c) "
           "+ 1) under the geometric centring. \"certified violation bound\": `build`'s, in the JSON "
@@ -547,18 +617,22 @@ def write_report(out_dir, results, config, figures, elapsed):
         r1 = r.get("route1", {})
         ok2 = [s for s in r.get("route2", []) if s.get("build_exit") == 0]
         s = max(ok2, key=lambda s: s["weight"]) if ok2 else None
-        a = (f"the hard MPC | {r1['cap']} (measured cap) | {100 * r1['certified_share']:.2f}% | "
+        a = (f"the hard MPC | {depth_label(r1)} | {100 * r1['certified_share']:.2f}% | "
              f"{r1['layers_mean']:.2f}" if r1.get("build_exit") == 0 else "build failed | - | - | -")
-        bpart = (f"the soft MPC (W = {s['weight']:g}) | {s['depth']} (certified) | {s['layers_mean']:.2f} | "
+        bpart = (f"the soft MPC (W = {s['weight']:g}) | {s['depth']} "
+                 f"({'certified, box' if s['certified'] else 'NOT certified'}) | {s['layers_mean']:.2f} | "
                  f"{fmt(s['violation_bound'])} / {fmt(s['violation_max'])} | "
                  f"{fmt(s['first_move_soft_vs_hard_max'])}" if s else "- | - | - | - | -")
         L.append(f"| {r['name']} | {a} | {bpart} |")
     L += ["", "Route 2 is shown at its largest weight (the one closest to the hard MPC); the other "
           "weights are in the table above.", ""]
+    L += timing_section(results)
     tg = targets(results)
     L += ["## Issue 8's \"Done when\"", "",
-          f"{sum(ok for _, ok in tg)} of {len(tg)} met.", ""]
-    L += [f"- {'met' if ok else '**NOT MET**'}: {d}" for d, ok in tg]
+          f"{sum(ok is True for _, ok in tg)} of {sum(ok is not None for _, ok in tg)} checked items met "
+          "(on the states and networks of this run; \"certified\" is the run-time certificate of each "
+          "evaluation).", ""]
+    L += [f"- {'not checked here' if ok is None else 'met' if ok else '**NOT MET**'}: {d}" for d, ok in tg]
     L += ["", "## Soundness checks", "",
           f"**{'All passed' if passed else 'FAILED'}** ({sum(ok for _, ok in ck)} of {len(ck)}).", ""]
     L += [f"- {'pass' if ok else '**FAIL**'}: {d}" for d, ok in ck]
@@ -574,7 +648,7 @@ def write_report(out_dir, results, config, figures, elapsed):
     (out_dir / "state_constraints.json").write_text(json.dumps(
         {"config": {k: v for k, v in config.items() if k != "discussion"}, "results": results,
          "checks": [{"check": d, "passed": bool(ok)} for d, ok in ck], "checks_passed": bool(passed),
-         "targets": [{"target": d, "met": bool(ok)} for d, ok in tg],
+         "targets": [{"target": d, "met": None if ok is None else bool(ok)} for d, ok in tg],
          "elapsed_seconds": elapsed}, indent=1, default=float))
     return passed
 

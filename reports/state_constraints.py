@@ -79,13 +79,23 @@ FALLBACK_TOL = 1e-9  # issue 8: with --fallback exact every state correct to 1e-
 # running the command line
 
 
+#: CPU seconds of the last :func:`cli` call (this process; the C backend runs in it, one thread)
+LAST_CPU = [0.0]
+
+
 def cli(argv):
-    """Run ``lurie-cert ARGV --json`` in this process: ``(exit code, JSON object, seconds)``."""
+    """Run ``lurie-cert ARGV --json`` in this process: ``(exit code, JSON object, seconds)``.
+
+    The wall-clock seconds are returned; the process's CPU seconds of the
+    same call are left in ``LAST_CPU[0]`` (on shared cores the wall clock
+    counts the time other jobs ran, the CPU time does not).
+    """
     out, err = io.StringIO(), io.StringIO()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = cli_main([str(a) for a in argv] + ["--json"])
     seconds = time.perf_counter() - t0
+    LAST_CPU[0] = time.process_time() - c0
     try:
         data = json.loads(out.getvalue())
     except json.JSONDecodeError:
@@ -118,6 +128,7 @@ def evaluate(net, X_path, tmp, tag, *, fallback=False):
     if fallback:
         argv += ["--fallback", "exact"]
     code, data, seconds = cli(argv)
+    data["cpu_seconds"] = LAST_CPU[0]
     layers, bound, method = read_report(R_path)
     return code, data, seconds, np.load(U_path), layers, bound, method
 
@@ -331,6 +342,8 @@ def route1(name, path, m, lo, hi, X, X_path, U_hard, samples, tmp, say):
                                           for k in ("network", "polished", "exact")},
         "curve_layers": curve_L.tolist(), "curve_certified": curve,
         "us_per_state": 1e6 * t_eval / X.shape[0], "us_per_state_fallback": 1e6 * t_fb / X.shape[0],
+        "cpu_us_per_state": 1e6 * e["cpu_seconds"] / X.shape[0],
+        "cpu_us_per_state_fallback": 1e6 * ef["cpu_seconds"] / X.shape[0],
         "error_max_fallback": float(np.abs(Uf - u_star).max()),
     })
     say(f"  route 1: cap {cap}, {100 * row['certified_share']:.2f}% certified, "
@@ -380,7 +393,8 @@ def route2(name, path, problem, lo, hi, X, X_path, U_hard, weight, samples, gap_
         "violation_unsound": int(np.count_nonzero(viol > sf["violation_bound"])),
         "violation_unsound_vertexwise": int(np.count_nonzero(viol > np.sqrt(gap_vertex / weight))),
         "soft_kkt_residual_max": float(np.max(sol.kkt_residual)),
-        "us_per_state": 1e6 * t_eval / X.shape[0], "daqp_soft": daqp_summary(t_daqp, err_daqp, bad_daqp),
+        "us_per_state": 1e6 * t_eval / X.shape[0], "cpu_us_per_state": 1e6 * e["cpu_seconds"] / X.shape[0],
+        "daqp_soft": daqp_summary(t_daqp, err_daqp, bad_daqp),
     })
     say(f"  route 2, weight {weight:g}: depth {row['depth']} (rate {row['rate']:.6g}, cond "
         f"{row['condition']:.3g}), violation bound {row['violation_bound']:.3g} (vertex-wise "
@@ -479,34 +493,41 @@ def targets(results):
 def timing_section(results):
     """Time per state of each route's whole `evaluate` command against DAQP's own C solve time."""
     L = ["## Time per state, against DAQP's C solve", "",
-         "| problem | DAQP, hard MPC: C solve median / mean / p99 (µs) | route 1: `evaluate` (µs / state) "
-         "| route 1 / DAQP mean | route 1 with `--fallback exact` (µs / state) | route 2 (W): `evaluate` "
-         "(µs / state) | route 2 / DAQP mean (hard) | DAQP, same soft QP: median / mean (µs) |",
+         "| problem | DAQP, hard MPC: C solve median / p99 / mean (µs) | route 1: `evaluate`, CPU (wall) "
+         "µs / state | route 1 CPU / DAQP median | route 1 with `--fallback exact`, CPU (wall) | route 2 (W): "
+         "`evaluate`, CPU (wall) µs / state | route 2 CPU / DAQP median (hard MPC) | DAQP on the same soft "
+         "QP: median / p99 (µs) |",
          "|---|---|---|---|---|---|---|---|"]
     for r in results:
         d, r1 = r.get("daqp_hard"), r.get("route1", {})
         if d is None:
             continue
-        a = (f"{r1['us_per_state']:.3g} | {r1['us_per_state'] / d['us_mean']:.2g}x | "
-             f"{r1['us_per_state_fallback']:.3g}" if r1.get("build_exit") == 0 else "- | - | -")
+        a = (f"{r1['cpu_us_per_state']:.3g} ({r1['us_per_state']:.3g}) | "
+             f"{r1['cpu_us_per_state'] / d['us_median']:.2g}x | "
+             f"{r1['cpu_us_per_state_fallback']:.3g} ({r1['us_per_state_fallback']:.3g})"
+             if r1.get("build_exit") == 0 else "- | - | -")
         rows2 = [s for s in r.get("route2", []) if s.get("build_exit") == 0]
-        b = " | ".join(["<br>".join(f"W = {s['weight']:g}: {s['us_per_state']:.3g}" for s in rows2),
-                        "<br>".join(f"{s['us_per_state'] / d['us_mean']:.2g}x" for s in rows2),
-                        "<br>".join(f"{s['daqp_soft']['us_median']:.3g} / {s['daqp_soft']['us_mean']:.3g}"
-                                    for s in rows2)]) if rows2 else "- | - | -"
-        L.append(f"| {r['name']} | {d['us_median']:.3g} / {d['us_mean']:.3g} / {d['us_p99']:.3g} | {a} | {b} |")
+        b = " | ".join([
+            "<br>".join(f"W = {s['weight']:g}: {s['cpu_us_per_state']:.3g} ({s['us_per_state']:.3g})" for s in rows2),
+            "<br>".join(f"{s['cpu_us_per_state'] / d['us_median']:.2g}x" for s in rows2),
+            "<br>".join(f"{s['daqp_soft']['us_median']:.3g} / {s['daqp_soft']['us_p99']:.3g}" for s in rows2),
+        ]) if rows2 else "- | - | -"
+        L.append(f"| {r['name']} | {d['us_median']:.3g} / {d['us_p99']:.3g} / {d['us_mean']:.3g} | {a} | {b} |")
     L += ["", "Measured in the same run on the same states, one process, one BLAS thread, on 2 cores "
-          "shared with other jobs (so every figure carries scheduling noise; DAQP's maximum is a "
-          "preemption, hence the median and the 99th percentile). **What each figure includes.** The "
-          "network's figure is the whole `lurie-cert evaluate NET.npz --states X.npy --output U.npy "
-          "--report R.csv` command divided by the states: loading and re-checking the network file, the "
-          "layers (C backend), the verified polish, the certificates, and writing the outputs. DAQP's is "
-          "its own C timer (`info[\"solve_time\"]`) alone, cold (working set reset per state), through one "
-          "`daqp.Model` set up once, input bounds as simple bounds and each state bound as one two-sided "
-          "row; it excludes the Python call and the update, so it is the per-QP cost a deployed DAQP "
-          "would pay. Its first move agrees with the exact MPC to "
+          "shared with other jobs. **What each figure includes.** The network's figure is the whole "
+          "`lurie-cert evaluate NET.npz --states X.npy --output U.npy --report R.csv` command, run in this "
+          "process, divided by the states: loading and re-checking the network file, the layers (C "
+          "backend), the verified polish, the certificates, and writing the outputs; CPU is the "
+          "process's CPU time (`time.process_time`), wall in brackets (it also counts the time other "
+          "jobs held the cores). DAQP's is its own C timer (`info[\"solve_time\"]`) alone, cold (working "
+          "set reset per state), through one `daqp.Model` set up once, input bounds as simple bounds and "
+          "each state bound as one two-sided row; it excludes the Python call and the update, so it is "
+          "the per-QP cost a deployed DAQP would pay. Its timer is a wall clock: the median is the "
+          "solve's own cost, the mean is inflated by the solves during which the process was preempted. "
+          "The ratios compare the network's CPU time with DAQP's median (above 1x: the network is "
+          "slower). DAQP's first move agrees with the exact MPC to "
           + ", ".join(f"{r['daqp_hard']['error_max']:.1g} ({r['name']})" for r in results if r.get("daqp_hard"))
-          + ". A ratio above 1x means the network is slower than DAQP.", ""]
+          + ".", ""]
     return L
 
 

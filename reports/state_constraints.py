@@ -486,7 +486,9 @@ def targets(results):
     out.append((f"the report compares both routes (side-by-side table below) on {len(both)} problems", bool(both)))
     out.append(("every regional certificate holds for the network it names, and an adversarial search in "
                 "the tests never finds a slower decay: not checked by this report (it concerns `certify`; "
-                "neither route here uses a regional certificate: route 1 has none, route 2's is global)", None))
+                "neither route here uses a regional certificate: route 1 has none, route 2's is global); the "
+                "search is in tests/test_certify_network.py::test_regional_certificate_of_the_auto_network_"
+                "names_it_and_holds_against_adversarial_gains, on a small random problem, not on the suite", None))
     return out
 
 
@@ -806,6 +808,37 @@ def make_figures(out_dir, results):
                        "over the box) above the measured violation; the soft first move approaches the "
                        "hard one; the certified depth and the conditioning grow, while the measured "
                        "layers with the polish stay small."))
+
+    timed = [r for r in results if r.get("daqp_hard") and r.get("route1", {}).get("cpu_us_per_state")]
+    if timed:
+        fig, ax = plt.subplots(figsize=(10, 4.2))
+        xs = np.arange(len(timed))
+        series = [("DAQP, hard MPC (C timer, median)", [r["daqp_hard"]["us_median"] for r in timed]),
+                  ("route 1: evaluate (CPU)", [r["route1"]["cpu_us_per_state"] for r in timed]),
+                  ("route 1 with --fallback exact (CPU)",
+                   [r["route1"]["cpu_us_per_state_fallback"] for r in timed])]
+        for wi, w in enumerate(sorted({s["weight"] for r in timed for s in r.get("route2", [])
+                                       if s.get("build_exit") == 0})):
+            series.append((f"route 2, W = {w:g}: evaluate (CPU)",
+                           [next((s["cpu_us_per_state"] for s in r.get("route2", [])
+                                  if s.get("weight") == w and s.get("build_exit") == 0), np.nan) for r in timed]))
+        width = 0.8 / len(series)
+        for k, (lab, vals) in enumerate(series):
+            ax.bar(xs + (k - (len(series) - 1) / 2) * width, vals, width, label=lab,
+                   color="k" if k == 0 else f"C{k - 1}")
+        ax.set_yscale("log")
+        ax.set_xticks(xs, [r["name"] for r in timed], rotation=15, fontsize=8)
+        ax.set_ylabel("µs per state")
+        ax.set_title("Time per state, same states, same run (network: whole evaluate command, CPU time;\n"
+                     "DAQP: its own C solve timer, cold, median)", fontsize=9)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1))
+        ax.grid(True, axis="y", which="both", alpha=0.3)
+        fig.tight_layout()
+        f = "state_constraints_time.png"
+        fig.savefig(fig_dir / f, dpi=130)
+        plt.close(fig)
+        figures.append((f, "Time per state: each route's whole `evaluate` command (CPU time per state) "
+                           "against DAQP's own C solve time (median, cold) on the same states."))
     return figures
 
 

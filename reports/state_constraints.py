@@ -755,8 +755,9 @@ def make_figures(out_dir, results):
     ax.set_xscale("log")
     ax.set_xlabel("layers (network, K = 0, verified polish after each layer as scheduled)")
     ax.set_ylabel("states certified at tol 1e-6 (%)")
-    ax.set_ylim(min([95.0] + [100 * min(r["route1"]["curve_certified"][-1], 1) - 1 for r in results
-                              if r.get("route1", {}).get("build_exit") == 0]), 100.3)
+    # from the lowest share at one layer (so that every curve is seen whole), at most 95%
+    ax.set_ylim(max(0.0, min([95.0] + [100 * r["route1"]["curve_certified"][0] - 2 for r in results
+                                       if r.get("route1", {}).get("build_exit") == 0])), 100.3)
     ax.set_title("Route 1 (hard constraints): share certified within L layers\n"
                  "(measured on random states of each box; dot: at the measured cap)", fontsize=10)
     ax.legend(fontsize=8, loc="lower right")

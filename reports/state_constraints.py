@@ -666,6 +666,7 @@ def write_report(out_dir, results, config, figures, elapsed):
     for f, caption in figures:
         L += [f"![{caption}](figures/{f})", "", f"*{caption}*", ""]
     L += config.get("discussion", [])
+    L += growth(results)
     L += notes(results)
     (out_dir / "state_constraints.md").write_text("\n".join(L) + "\n")
     (out_dir / "state_constraints.json").write_text(json.dumps(
@@ -689,14 +690,32 @@ DISCUSSION = [
     "- **Route 2 has an a priori certified depth**, a real-time budget that holds for every state of "
     "the box with no fallback, and a certified bound on the constraint violation. But it solves another "
     "problem: the soft MPC's first move differs from the hard one (measured above), and the "
-    "violation bound shrinks only like 1/sqrt(W) while the conditioning grows like W and the certified "
-    "depth like sqrt(W). Choose it when the state bounds are soft limits by nature (comfort, wear, "
+    "violation bound shrinks only like 1/sqrt(W) while the conditioning and the certified depth grow "
+    "with W (measured growth below). Choose it when the state bounds are soft limits by nature (comfort, wear, "
     "tracking envelopes), when a hard real-time bound on the computation matters more than exact "
     "constraint satisfaction, or when the problem may be infeasible (the soft MPC is always feasible).",
     "- In practice the two certified depths are worst cases over the slope class: with the verified "
     "polish both routes need a few layers on average (tables above), so the deployed cost is dominated "
     "by the polish solves, not by the depth.", "",
 ]
+
+
+def growth(results):
+    """Measured growth of route 2's condition number, depth and violation bound per decade of W."""
+    L = []
+    for r in results:
+        ok = sorted((s for s in r.get("route2", []) if s.get("build_exit") == 0), key=lambda s: s["weight"])
+        if len(ok) < 2:
+            continue
+        a, b = ok[0], ok[-1]
+        dec = np.log10(b["weight"] / a["weight"])
+        per = lambda k: (b[k] / a[k]) ** (1 / dec) if a[k] > 0 else float("inf")  # noqa: E731
+        L.append(f"- {r['name']}, W = {a['weight']:g} to {b['weight']:g}, per decade of W: condition "
+                 f"number x{per('condition'):.3g}, certified depth x{per('depth'):.3g}, violation bound "
+                 f"x{per('violation_bound'):.3g}, measured max violation x{per('violation_max'):.3g} "
+                 f"(1/sqrt(W) would be x{10 ** -0.5:.3g}; W: x10).")
+    return (["Measured growth (route 2, geometric mean per decade of W over the weights built):", ""]
+            + L + [""]) if L else []
 
 
 def notes(results):

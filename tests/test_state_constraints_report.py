@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 
 from conftest import ROOT
 
@@ -38,7 +39,9 @@ def test_quick_report_is_written_and_sound(tmp_path):
     assert "## The two routes side by side" in md
     assert "| double_integrator_velocity | 20 / 10 | 4 + 100 |" in md
     assert "## Time per state, against DAQP's C solve" in md
-    assert "4096 (measured cap, not a bound)" in md or "(measured cap, not a bound) |" in md
+    # the depth is labelled as what it is, in the side-by-side table
+    assert re.search(r"\| double_integrator_velocity \| the hard MPC \| \d+ \(measured cap, not a bound\) \|", md)
+    assert re.search(r"\| the soft MPC \(W = 1000\) \| \d+ \(certified, box\) \|", md)
     assert "**All passed**" in md and "**FAIL**" not in md
 
     assert doc["checks_passed"] is True

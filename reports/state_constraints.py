@@ -451,13 +451,14 @@ def depth_label(r1):
     return f"{r1['cap']} ({'certified' if r1['claim'] == 'certified' else 'measured cap, not a bound'})"
 
 
-def targets(results):
+def targets(results, skipped=()):
     """Issue 8's "Done when", item by item, each ``(description, met)`` (``met`` None: not checked here)."""
     out = []
     have = {r["name"]: r for r in results}
+    why = {s.split(":", 1)[0].strip(): s.split(":", 1)[1].strip() for s in skipped if ":" in s}
     for n in ISSUE_PROBLEMS:
         if n not in have:
-            out.append((f"{n}: not run in this report", None))
+            out.append((f"{n}: not run in this report" + (f" ({why[n]})" if n in why else ""), None))
     for r in results:
         n, r1 = r["name"], r.get("route1", {})
         n = n if n in ISSUE_PROBLEMS else f"{n} (not in the issue's list)"
@@ -650,7 +651,7 @@ def write_report(out_dir, results, config, figures, elapsed):
     L += ["", "Route 2 is shown at its largest weight (the one closest to the hard MPC); the other "
           "weights are in the table above.", ""]
     L += timing_section(results)
-    tg = targets(results)
+    tg = targets(results, config.get("skipped") or ())
     L += ["## Issue 8's \"Done when\"", "",
           f"{sum(ok is True for _, ok in tg)} of {sum(ok is not None for _, ok in tg)} checked items met "
           "(on the states and networks of this run; \"certified\" is the run-time certificate of each "
@@ -865,7 +866,7 @@ def make_figures(out_dir, results):
 # ---------------------------------------------------------------------------------------------
 
 
-def combine(dirs, out_dir):
+def combine(dirs, out_dir, not_run=()):
     """One report from several runs' JSON (same states, seed, weights; disjoint problems)."""
     docs = [json.loads((Path(d) / "state_constraints.json").read_text()) for d in dirs]
     keys = ("states", "seed", "weights", "tol", "quick")
@@ -880,7 +881,7 @@ def combine(dirs, out_dir):
     config = dict(docs[0]["config"], problems=names, discussion=DISCUSSION,
                   runs=[" ".join(["python reports/state_constraints.py"] + doc["config"]["argv"])
                         for doc in docs],
-                  skipped=[s for doc in docs for s in doc["config"].get("skipped") or []])
+                  skipped=[s for doc in docs for s in doc["config"].get("skipped") or []] + list(not_run))
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = make_figures(out_dir, results)
     passed = write_report(out_dir, results, config, figures,
@@ -902,9 +903,11 @@ def main(argv=None):
     ap.add_argument("--combine", nargs="+", type=Path, metavar="DIR",
                     help="write one report into --out from the state_constraints.json of earlier runs "
                          "(each with its own --problems, run side by side); runs nothing")
+    ap.add_argument("--not-run", action="append", default=[], metavar="NAME: REASON",
+                    help="with --combine: a problem that was not run to the end, and why (repeatable)")
     args = ap.parse_args(argv)
     if args.combine:
-        return combine(args.combine, args.out)
+        return combine(args.combine, args.out, args.not_run)
     names = (args.problems.split(",") if args.problems else
              ["double_integrator_velocity"] if args.quick else list(PROBLEMS))
     k = args.states or (300 if args.quick else 10000)

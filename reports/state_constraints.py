@@ -668,6 +668,7 @@ def write_report(out_dir, results, config, figures, elapsed):
         L += [f"![{caption}](figures/{f})", "", f"*{caption}*", ""]
     L += config.get("discussion", [])
     L += growth(results)
+    L += inactive_notes(results)
     L += notes(results)
     (out_dir / "state_constraints.md").write_text("\n".join(L) + "\n")
     (out_dir / "state_constraints.json").write_text(json.dumps(
@@ -699,6 +700,21 @@ DISCUSSION = [
     "polish both routes need a few layers on average (tables above), so the deployed cost is dominated "
     "by the polish solves, not by the depth.", "",
 ]
+
+
+def inactive_notes(results):
+    """Problems whose state bounds never bind on the states drawn (the soft MPC equals the hard one)."""
+    L = []
+    for r in results:
+        ok = [s for s in r.get("route2", []) if s.get("build_exit") == 0]
+        if ok and all(s["violation_max"] == 0 and s["first_move_soft_vs_hard_max"] < 1e-9 for s in ok):
+            L.append(f"- **{r['name']}: the state bounds do not bind on the states drawn.** At every weight "
+                     f"(down to W = {min(s['weight'] for s in ok):g}) the soft plans violate no bound and the "
+                     f"soft first move equals the hard one to "
+                     f"{max(s['first_move_soft_vs_hard_max'] for s in ok):.1g}, so no state bound has a nonzero "
+                     "multiplier there: on this box the problem is state-constrained in name, and its route 1 "
+                     "figures are those of an input-bounded problem written with more units than variables.")
+    return (["## Where the state bounds bind", ""] + L + [""]) if L else []
 
 
 def growth(results):
@@ -807,8 +823,8 @@ def make_figures(out_dir, results):
         axes[1, 0].plot(w, [max(s["layers_max"], 1) for s in ok], "--x", color=c)
         axes[1, 1].plot(w, [s["condition"] for s in ok], "-o", color=c)
     titles = [("violation of a state bound: certified bound (solid),\nvertex-wise bound (dotted), "
-               "measured max (dashed)", "violation"),
-              ("first move, soft vs hard MPC (measured max)", "|u0 soft - u0 hard|_inf"),
+               "measured max (dashed; 0 drawn at 1e-12)", "violation"),
+              ("first move, soft vs hard MPC (measured max; 0 drawn at 1e-16)", "|u0 soft - u0 hard|_inf"),
               ("certified a priori depth (solid),\nmeasured max layers with early exit and polish (dashed)",
                "layers"),
               ("condition number of the scaled I - D (network built)", "condition number")]

@@ -743,7 +743,9 @@ def notes(results):
          "f_unc*(x) (QP costs u'Hu + 2(Fx)'u, without the constant terms in x). That inequality is right. "
          "It then bounds max f_hard* and min f_unc* over the box separately, at the vertices, saying that "
          "f_hard* is convex in x. **f_hard* alone is not convex**: the MPC value function is, but f_hard* is "
-         "it minus the convex quadratic x'Yx of the constant terms. Measured (f_hard* at the box's centre "
+         "it minus the convex quadratic x'Yx of the constant terms, and wherever no constraint is active it "
+         "equals f_unc*(x) = -(Fx)'H^-1(Fx), which is concave (lurie_cert/build.py, docstring of "
+         "`soft_violation_bound`). Measured (f_hard* at the box's centre "
          "against its largest value at a vertex):", "",
          "| problem | max over the vertices of f_hard* | f_hard* at the centre | vertex-wise max of "
          "f_hard* - f_unc* | ratio of the two bounds |", "|---|---|---|---|---|"]

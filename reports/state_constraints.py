@@ -477,6 +477,8 @@ def targets(results, skipped=()):
                         f"{r1['fallback_rel_error_max']:.2g}, {r1['fallback_above_1e-9']} states above 1e-9)",
                         r1["error_max_fallback"] <= FALLBACK_TOL))
         ok2 = [s for s in r.get("route2", []) if s.get("build_exit") == 0]
+        if r.get("incomplete"):
+            n = f"{n} (run stopped during route 2: weights {', '.join(f'{s:g}' for s in [x['weight'] for x in r.get('route2', [])]) or 'none'} finished)"
         out.append((f"{n}: the soft formulation reports its depth and its violation bound: "
                     + ("; ".join(f"W = {s['weight']:g}: depth {s['depth']} "
                                  f"({'certified' if s['certified'] else 'NOT certified'}), violation bound "
@@ -887,7 +889,7 @@ def make_figures(out_dir, results):
 def combine(dirs, out_dir, not_run=()):
     """One report from several runs' JSON (same states, seed, weights; disjoint problems)."""
     docs = [json.loads((Path(d) / "state_constraints.json").read_text()) for d in dirs]
-    keys = ("states", "seed", "weights", "tol", "quick")
+    keys = ("states", "seed", "tol", "quick")  # the weights may differ: each route 2 row names its own
     for d, doc in zip(dirs[1:], docs[1:]):
         if any(doc["config"][k] != docs[0]["config"][k] for k in keys):
             raise SystemExit(f"{d}: run with other {', '.join(keys)} than {dirs[0]}")
@@ -967,11 +969,18 @@ def main(argv=None):
             gap, fmax = vertexwise_violation_gap(problem, lo, hi)
             r["vertex_gap"], r["vertex_f_hard_max"] = gap, fmax
             r["centre_f_hard"] = f_hard_at(problem, (lo + hi) / 2)
-            r["route2"] = [route2(name, path, problem, lo, hi, X, X_path, U_hard, w, samples, gap, tmp, say)
-                           for w in weights]
+            # the report is rewritten after every route, so that a long run that is stopped
+            # still leaves every finished measurement ("incomplete" marks the problem in progress)
+            r["route2"], r["incomplete"] = [], True
             results.append(r)
-            figures = make_figures(out_dir, results)
-            passed = write_report(out_dir, results, config, figures, time.perf_counter() - t0)
+            for w in weights:
+                passed = write_report(out_dir, results, config, make_figures(out_dir, results),
+                                      time.perf_counter() - t0)
+                r["route2"].append(route2(name, path, problem, lo, hi, X, X_path, U_hard, w, samples, gap,
+                                          tmp, say))
+            r["incomplete"] = False
+            passed = write_report(out_dir, results, config, make_figures(out_dir, results),
+                                  time.perf_counter() - t0)
             say(f"{name}: done, report written ({time.perf_counter() - t0:.0f} s so far)")
     return 0 if passed else 1
 

@@ -33,7 +33,7 @@ import numpy as np
 
 from . import _qp
 
-__all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns"]
+__all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns", "law_certificate"]
 
 
 def _forward(L, R):
@@ -135,7 +135,9 @@ class ActiveSetCache:
         Zx, z0 = np.asarray(net.Zx), np.asarray(net.z0)
         self.sets, self.keys, self.lists = sets, keys, lists
         self.E, self.V = [], []
-        for pat in sets:
+        listed = np.zeros(sets.shape[0], dtype=bool)
+        listed[lists[lists >= 0]] = True
+        for pat, used in zip(sets, listed):
             A = np.flatnonzero(pat)
             up, dn = pat[A] > 0, pat[A] < 0
             # t_A(x) = t0 + T x on the active side
@@ -143,6 +145,10 @@ class ActiveSetCache:
             T = np.where(up[:, None], net.hix[A], net.lox[A])
             if np.any(~np.isfinite(t0)):
                 raise ValueError("a cached set activates a side that has no bound")
+            if not used:  # no bucket lists it: never tried (files written before the pruning)
+                self.E.append(np.zeros((A.size, n + 1)))
+                self.V.append(np.zeros((p, n + 1)))
+                continue
             try:
                 E = np.linalg.solve(M[np.ix_(A, A)], np.c_[Zx[A] - T, z0[A] - t0]) if A.size \
                     else np.zeros((0, n + 1))
@@ -152,21 +158,90 @@ class ActiveSetCache:
             self.E.append(E)
             self.V.append(Vx)
         self._bucket = {k.tobytes(): i for i, k in enumerate(keys)}
+        self.laws = None  # per-set law certificates, once attached to a Polisher
+        self._law_net = None
+
+    def attach(self, pol):
+        """Derive each set's law certificate for the polisher ``pol`` (see :func:`law_certificate`)."""
+        if self._law_net is pol.net and self.laws is not None:
+            return
+        listed = np.zeros(self.sets.shape[0], dtype=bool)
+        listed[self.lists[self.lists >= 0]] = True
+        self.laws = [law_certificate(pol, pat) if ok else _no_law(pol, pat) for pat, ok in zip(self.sets, listed)]
+        self._law_net = pol.net
+        self._c_tables = None
+
+    def certify_laws(self, pol, X, keys, tol):
+        """``(U, bound, σ, found)``: the first cached set, in bucket order, whose law certificate holds.
+
+        The certificate (:func:`law_certificate`) needs no solve and no
+        residual at run time: only the set's affine laws at ``x`` and
+        margins linear in ``|x|``.  ``U`` is the full point ``ū(x)`` with its
+        first move clipped onto the input bounds; ``bound`` is inf where no
+        set is certified within ``tol``.
+        """
+        X = np.atleast_2d(X)
+        s, p = X.shape[0], self.sets.shape[1]
+        nu = pol.H.shape[0]
+        U = np.full((s, nu), np.nan)
+        sigma = np.zeros((s, p))
+        bound = np.full(s, np.inf)
+        found = np.zeros(s, dtype=bool)
+        if self.laws is None or s == 0:
+            return U, bound, sigma, found
+        Xa = np.c_[X, np.ones(s)]
+        xn = np.linalg.norm(X, axis=1) * (1 + 1e-12)
+        xi = np.abs(X).max(axis=1, initial=0.0)
+        b = np.array([self._bucket.get(k.tobytes(), -1) for k in np.atleast_2d(keys)], dtype=np.int64)
+        for c in range(self.lists.shape[1]):
+            cand = np.where(b >= 0, self.lists[np.maximum(b, 0), c], -1)
+            todo = np.flatnonzero(~found & (cand >= 0))
+            for j in np.unique(cand[todo]):
+                rows = todo[cand[todo] == j]
+                L = self.laws[j]
+                a_s, b_s, a_u, b_u = L["consts"]
+                if not np.isfinite(a_s):
+                    continue
+                e_sig = a_s * xn[rows] + b_s
+                e_u = a_u * xn[rows] + b_u
+                xr = xi[rows][:, None]
+                sg = Xa[rows] @ L["E"].T
+                ok = np.all(L["sign"] * sg - (L["act"][:, 0] * xr + L["act"][:, 1]) > e_sig[:, None], axis=1)
+                sl = Xa[rows] @ L["slack"].T
+                ok &= np.all(sl - (L["slack_err"][:, 0] * xr + L["slack_err"][:, 1])
+                             > e_u[:, None] * L["slack_err"][:, 2], axis=1)
+                uf = Xa[rows] @ L["first"].T
+                dmax = np.max(L["first_err"][:, 0] * xr + L["first_err"][:, 1], axis=1, initial=0.0)
+                bb = (e_u * pol.h_first + dmax) * (1 + 1e-12)
+                ok &= bb <= tol
+                r = rows[ok]
+                if r.size == 0:
+                    continue
+                U[r] = Xa[r] @ L["U"].T
+                U[r, :pol.m] = np.clip(uf[ok], pol.first_lo, pol.first_hi)
+                A = np.flatnonzero(self.sets[j])
+                if A.size:
+                    sigma[np.ix_(r, A)] = sg[ok]
+                bound[r] = bb[ok]
+                found[r] = True
+        return U, bound, sigma, found
 
     @property
     def n_sets(self):
         return int(self.sets.shape[0])
 
     @classmethod
-    def from_samples(cls, net, guesses, optimal, *, max_sets=4096, max_doubles=4_000_000, per_bucket=32,
-                     min_count=2):
+    def from_samples(cls, net, guesses, optimal, *, max_sets=4096, max_doubles=4_000_000, per_bucket=128,
+                     min_count=1):
         """The cache of sampled (guess pattern, optimal pattern) pairs.
 
         Keeps the most frequent optimal sets within ``max_sets`` and
         ``max_doubles`` (their laws' size); each guess pattern becomes a
         bucket listing up to ``per_bucket`` kept sets met from it at least
-        ``min_count`` times (a set met once from a bucket is as likely a tail
-        as a region), most frequent first.
+        ``min_count`` times, most frequent first.  A wrong set costs little
+        now: its law certificate fails at its first violated row, with no
+        solve; so every set met is listed (a coarse key such as the first
+        layer's pattern can lead to a hundred regions).
         """
         guesses = np.asarray(guesses, dtype=np.int8)
         optimal = np.asarray(optimal, dtype=np.int8)
@@ -195,7 +270,14 @@ class ActiveSetCache:
         keep = lists[:, 0] >= 0
         if not keep.any():
             return None  # no bucket met one set twice: nothing worth guessing from
-        return cls(net, sets[kept].reshape(-1, p), keys[keep], lists[keep])
+        lists = lists[keep]
+        lists = lists[:, : max(1, int((lists >= 0).sum(axis=1).max()))]  # as wide as the longest list
+        # only the sets some bucket lists are worth their laws (and their load time)
+        used = np.unique(lists[lists >= 0])
+        remap = np.full(len(kept) + 1, -1, dtype=np.int64)
+        remap[used] = np.arange(used.size)
+        lists = np.where(lists >= 0, remap[lists], -1)
+        return cls(net, sets[kept][used].reshape(-1, p), keys[keep], lists)
 
     def locate(self, X, keys, lo, hi):
         """``(σ, found)``: the cached set whose region holds each state, tried in its bucket's order."""
@@ -238,10 +320,140 @@ class ActiveSetCache:
         off = np.concatenate([[0], np.cumsum((p + ks) * n1)]).astype(np.int64)
         flat = np.concatenate([np.r_[v.reshape(-1), e.reshape(-1)] for v, e in zip(self.V, self.E)]) \
             if self.V else np.zeros(1)
+        blocks = [_law_block(L) for L in self.laws] if self.laws is not None else \
+            [np.r_[0.0, e.shape[0], np.inf, np.inf, np.inf, np.inf] for e in self.E]  # never certified
+        coff = np.concatenate([[0], np.cumsum([bl.size for bl in blocks])]).astype(np.int64)
         return {"ckeys": np.ascontiguousarray(keys, dtype=np.uint64), "ctable": table,
                 "clists": np.ascontiguousarray(self.lists, dtype=np.int32), "csets": np.ascontiguousarray(self.sets),
                 "claw_off": off, "claw": np.ascontiguousarray(flat, dtype=np.float64),
+                "ccert_off": coff[:-1] if blocks else np.zeros(1, dtype=np.int64),
+                "ccert": np.ascontiguousarray(np.concatenate(blocks) if blocks else np.zeros(1), dtype=np.float64),
                 "cwords": keys.shape[1], "csize": T, "cper": self.lists.shape[1]}
+
+
+def law_certificate(pol, pat):
+    """The run-time certificate of one cached set's affine laws (no solve, no residual at run time).
+
+    A cached set ``A`` carries its unit activations ``σ̄(x) = E [x; 1]`` and
+    the point ``ū(x) = U [x; 1]`` (``U = [Y_f 0] + W_f Σ``, exact units
+    snapped), both with coefficients stored in floating point.  The KKT
+    certificate of :meth:`Polisher.certify_kkt` holds for the *real*
+    values of these laws, and its residuals are affine in ``x`` with
+    coefficients fixed by the set:
+
+    ``r_u(x) = (H U + [F 0] + g'Σ) [x; 1]``, ``r_b(x) = (g_A U - [T_A t_A]) [x; 1]``.
+
+    Computed here once, with the rounding of the products bounded by
+    ``γ (|H||U| + |F| + |g'||Σ|)`` (Higham 2002, §3.5), they give
+    ``||r_u||_{H^-1} <= a_u ||x||_2 + b_u`` and ``||r_b|| <= a_b ||x||_2 + b_b``,
+    hence the error bounds ``e_σ`` and ``e_u`` of the KKT certificate as
+    ``α ||x||_2 + β``.  At run time the laws are evaluated at ``x``: every
+    active ``σ̄_a`` must keep its side's sign by more than ``e_σ``, and every
+    inactive side's slack ``s_i(x) = S_i [x; 1]`` (coefficients computed here,
+    with their rounding) must exceed ``sqrt(S_ii) e_u``; the evaluation's own
+    rounding, ``γ (||c_x||_1 ||x||_inf + |c_1|)`` per row, is taken off each
+    side.  Then ``ū(x)`` is the optimum of its set and the QP's, and
+    ``|ū_0(x) - u*_0| <= e_u sqrt((H^-1)_jj) + rounding``.  A set whose
+    Gram matrix has no positive eigenvalue bound gets infinite constants
+    (never certified).
+    """
+    net = pol.net
+    p, n, m = net.n_units, net.n, pol.m
+    nu = pol.H.shape[0]
+    gam = 2.0 * pol.gamma  # gamma_k (k = nu + p + n + 2 terms, more than any sum here), doubled
+    # for the rounding of the error bounds themselves
+    c = pol.law_data()
+    A = np.flatnonzero(pat)
+    k = A.size
+    T = np.where((pat[A] > 0)[:, None], c["THi"][A], c["TLo"][A])
+    none = _no_law(pol, pat)
+    if not np.all(np.isfinite(T)):
+        return none
+    # the laws from the QP itself (the Gram matrix g H^-1 g', not I - D, which is dM away):
+    # σ_A = -S_AA^-1 (t_A + g_A H^-1 F x), u = -H^-1 (F x + g_A' σ_A)
+    lam = -1.0
+    E = np.zeros((0, n + 1))
+    if k:
+        try:
+            Lg = np.linalg.cholesky(c["S"][np.ix_(A, A)])
+            E = -_cho_solve(Lg, T + c["W"][A])
+            Ls = np.linalg.cholesky(pol.M[np.ix_(A, A)])
+            fro = float(np.linalg.norm(np.linalg.inv(Ls))) * 1.01  # rounding of the inverse
+            lam = 1.0 / fro ** 2 - 4 * k * _qp.EPS * pol.lam_max_M - pol.dM
+        except np.linalg.LinAlgError:
+            return none
+        if not (lam > 0 and np.all(np.isfinite(E))):
+            return none
+    U = -c["Q"] - c["P"][:, A] @ E
+    if k:  # one step of iterative refinement: the certificate's constants are its residuals
+        Ru = pol.H @ U + c["Fa"] + pol.g[A].T @ E
+        HRu = _cho_solve(pol.LH, Ru)
+        dE = _cho_solve(Lg, pol.g[A] @ U - T - pol.g[A] @ HRu)
+        U = U - HRu - c["P"][:, A] @ dE
+        E = E + dE
+    ex = A[pol.exact[A]]
+    if ex.size:
+        U[pol.var[ex]] = 0.0
+        U[pol.var[ex], n] = np.where(pat[ex] > 0, pol.snap_hi[ex], pol.snap_lo[ex])
+    aU = np.abs(U)
+    g, ag = pol.g, c["ag"]
+    Ru = pol.H @ U + c["Fa"] + g[A].T @ E
+    ERu = gam * (c["aH"] @ aU + c["aFa"] + ag[A].T @ np.abs(E))
+    gU = g @ U
+    agU = ag @ aU
+
+    def split(R, ER, scale=1.0):  # ||R [x; 1]||_2 <= a ||x||_2 + b
+        up = 1 + 1e-10
+        return (scale * (np.linalg.norm(R[:, :n]) + np.linalg.norm(ER[:, :n])) * up,
+                scale * (np.linalg.norm(R[:, n]) + np.linalg.norm(ER[:, n])) * up)
+
+    a_u, b_u = split(Ru, ERu, pol.inv_sqrt_lam)
+    up = 1 + 1e-10
+    if k == 0:
+        consts = (0.0, 0.0, a_u, b_u)
+    else:
+        a_b, b_b = split(gU[A] - T, gam * (agU[A] + np.abs(T)))
+        sl = np.sqrt(lam)
+        consts = ((a_u / sl + a_b / lam) * up, (b_u / sl + b_b / lam) * up,
+                  (a_u + a_b / sl) * up, (b_u + b_b / sl) * up)
+    aE = np.abs(E)
+    act = gam * np.stack([aE[:, :n].sum(axis=1), aE[:, n]], axis=1)
+    inact = pat == 0
+    hi_i = np.flatnonzero(inact & c["hi_ok"])
+    lo_i = np.flatnonzero(inact & c["lo_ok"])
+    rows = np.concatenate([c["THi"][hi_i] - gU[hi_i], gU[lo_i] - c["TLo"][lo_i]])
+    er = gam * np.concatenate([agU[hi_i] + c["aTHi"][hi_i], agU[lo_i] + c["aTLo"][lo_i]])
+    ar = np.abs(rows)
+    errs = np.stack([gam * ar[:, :n].sum(axis=1) + er[:, :n].sum(axis=1), gam * ar[:, n] + er[:, n],
+                     pol.sqrt_Mii[np.concatenate([hi_i, lo_i])]], axis=1)
+    first = U[:m]
+    af = aU[:m]
+    return {"U": U, "first": first, "E": E, "sign": pat[A].astype(float), "consts": consts, "act": act,
+            "first_err": gam * np.stack([af[:, :n].sum(axis=1), af[:, n]], axis=1),
+            "slack": rows.reshape(-1, n + 1), "slack_err": errs.reshape(-1, 3)}
+
+
+def _no_law(pol, pat):
+    """A set that no bucket lists: never tried, never certified."""
+    n, m, k = pol.net.n, pol.m, int(np.count_nonzero(pat))
+    return {"U": np.zeros((pol.H.shape[0], n + 1)), "first": np.zeros((m, n + 1)), "E": np.zeros((k, n + 1)),
+            "sign": pat[pat != 0].astype(float), "consts": (np.inf,) * 4, "act": np.zeros((k, 2)),
+            "first_err": np.zeros((m, 2)), "slack": np.zeros((0, n + 1)), "slack_err": np.zeros((0, 3))}
+
+
+def _cho_solve(L, B):
+    """``(L L')^-1 B`` for a lower Cholesky factor ``L`` (two triangular solves, numpy only)."""
+    return np.linalg.solve(L.T, np.linalg.solve(L, B))
+
+
+def _law_block(L):
+    """One set's law certificate, flat for the kernel: q, k, the four constants, the first-move law
+    (m x (n+1)) and its rounding (m x 2), the active laws (k x (n+1)) and their rounding (k x 2), the
+    slack rows (q x (n+4))."""
+    q, k = L["slack"].shape[0], L["act"].shape[0]
+    return np.concatenate([[q, k], np.asarray(L["consts"], dtype=float), L["first"].ravel(),
+                           L["first_err"].ravel(), L["E"].ravel(), L["act"].ravel(),
+                           np.c_[L["slack"], L["slack_err"]].ravel()])
 
 
 class Polisher:
@@ -345,6 +557,23 @@ class Polisher:
         self.dM = float(np.linalg.norm(self.M - S, 2)) + 2.0 * (nu + p) * _qp.EPS * nb
         self.lam_max_M = float(np.linalg.eigvalsh(0.5 * (self.M + self.M.T))[-1]) * (1 + 1e-8) + self.dM
         self.sqrt_Mii = np.sqrt(np.maximum(np.diag(self.M), 0.0) + self.dM)
+        if cache is not None:
+            cache.attach(self)
+
+    def law_data(self):
+        """The QP's matrices the law certificates share (computed once): ``P = H^-1 g'``,
+        ``Q = H^-1 [F 0]``, the Gram matrix ``S = g P``, ``W = g Q``, the thresholds' laws."""
+        if getattr(self, "_law_data", None) is None:
+            net, n, nu = self.net, self.net.n, self.H.shape[0]
+            Fa = np.c_[self.F, np.zeros(nu)]
+            P = _cho_solve(self.LH, self.g.T)
+            Q = _cho_solve(self.LH, Fa)
+            THi, TLo = np.c_[net.hix, net.hi0], np.c_[net.lox, net.lo0]
+            self._law_data = {"P": P, "Q": Q, "S": self.g @ P, "W": self.g @ Q, "Fa": Fa, "aFa": np.abs(Fa),
+                              "aH": np.abs(self.H), "ag": np.abs(self.g), "THi": THi, "TLo": TLo,
+                              "aTHi": np.abs(THi), "aTLo": np.abs(TLo),
+                              "hi_ok": np.all(np.isfinite(THi), axis=1), "lo_ok": np.all(np.isfinite(TLo), axis=1)}
+        return self._law_data
 
     # -- certificate -------------------------------------------------------
     def multipliers(self, sigma):
@@ -556,8 +785,20 @@ class Polisher:
         todo = np.arange(s)
         steps = max(0, int(steps))
         if self.cache is not None and steps and todo.size:
+            # a cached set whose law certificate holds: no solve, no residual (counted as a solve)
+            Ul, bl, sl, hit = self.cache.certify_laws(self, X, pattern, tol)
+            hi_ = np.flatnonzero(hit)
+            if hi_.size:
+                used[hi_] += 1
+                Uout[hi_], bound[hi_], sig_out[hi_] = Ul[hi_], bl[hi_], sl[hi_]
+                todo = np.setdiff1d(todo, hi_)
+        if self.cache is not None and steps and todo.size:
             # the cached region that holds the state, if any: one certificate (counted as a solve)
-            sig_c, found = self.cache.locate(X, pattern, lo, hi)
+            sig_c, found = self.cache.locate(X[todo], pattern[todo], lo[todo], hi[todo])
+            found = np.isin(np.arange(s), todo[found])
+            sig_c_full = np.zeros((s, net.n_units))
+            sig_c_full[todo] = sig_c
+            sig_c = sig_c_full
             fi = np.flatnonzero(found)
             if fi.size:
                 used[fi] += 1

@@ -566,6 +566,8 @@ def write_report(out_dir, results, config, figures, elapsed):
          "violation of the state bounds by the soft MPC's plan is bounded (certified, over the box). "
          "The network computes the soft MPC, not the hard one.",
          ""]
+    for note in config.get("notes") or []:
+        L += [f"**Note.** {note}", ""]
     L += ["## Route 1: the hard MPC, certified state by state", "",
           "| problem | units / variables | build states (vertices + random) | build s | depth | certified at 1e-6 "
           "| certified exact (polished) | layers mean / max | max reported bound | max error vs exact MPC "
@@ -886,7 +888,7 @@ def make_figures(out_dir, results):
 # ---------------------------------------------------------------------------------------------
 
 
-def combine(dirs, out_dir, not_run=()):
+def combine(dirs, out_dir, not_run=(), notes_=()):
     """One report from several runs' JSON (same states, seed, weights; disjoint problems)."""
     docs = [json.loads((Path(d) / "state_constraints.json").read_text()) for d in dirs]
     keys = ("states", "seed", "tol", "quick")  # the weights may differ: each route 2 row names its own
@@ -901,7 +903,8 @@ def combine(dirs, out_dir, not_run=()):
     config = dict(docs[0]["config"], problems=names, discussion=DISCUSSION,
                   runs=[" ".join(["python reports/state_constraints.py"] + doc["config"]["argv"])
                         for doc in docs],
-                  skipped=[s for doc in docs for s in doc["config"].get("skipped") or []] + list(not_run))
+                  skipped=[s for doc in docs for s in doc["config"].get("skipped") or []] + list(not_run),
+                  notes=list(notes_))
     out_dir.mkdir(parents=True, exist_ok=True)
     figures = make_figures(out_dir, results)
     passed = write_report(out_dir, results, config, figures,
@@ -923,11 +926,14 @@ def main(argv=None):
     ap.add_argument("--combine", nargs="+", type=Path, metavar="DIR",
                     help="write one report into --out from the state_constraints.json of earlier runs "
                          "(each with its own --problems, run side by side); runs nothing")
+    ap.add_argument("--note", action="append", default=[], metavar="TEXT",
+                    help="with --combine: a paragraph under the report's header, e.g. the library "
+                         "version measured (repeatable)")
     ap.add_argument("--not-run", action="append", default=[], metavar="NAME: REASON",
                     help="with --combine: a problem that was not run to the end, and why (repeatable)")
     args = ap.parse_args(argv)
     if args.combine:
-        return combine(args.combine, args.out, args.not_run)
+        return combine(args.combine, args.out, args.not_run, args.note)
     names = (args.problems.split(",") if args.problems else
              ["double_integrator_velocity"] if args.quick else list(PROBLEMS))
     k = args.states or (300 if args.quick else 10000)

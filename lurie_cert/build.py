@@ -295,7 +295,8 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
     share = row["uncertified"] / X.shape[0]
     why = (f"no slope-class certificate can exist ({obs.reason.split(':')[0]}); the schedule with the "
            f"fewest uncertified sampled states ({row['uncertified']}), then the least work; the cap of "
-           f"{row['depth']} layers is measured on the samples (twice the most a certified state needed)")
+           f"{row['depth']} layers is measured on the samples (twice the most a certified state needed, "
+           f"within [32, {_MEASURE_CAP}])")
     built = replace(built, provenance={"built_by": "lurie-cert build", "chosen": row, "claim": "measured",
                                        "samples": int(X.shape[0]), "cache_samples": int(Xc.shape[0]),
                                        "obstruction": obs.reason})
@@ -317,9 +318,13 @@ def soft_violation_bound(problem, weight, box_lo, box_hi):
     the hard optimum is feasible for the soft QP with ``s = 0``, and the
     soft optimum costs at least the unconstrained one, so
     ``weight ||s*||² <= f_hard*(x) - f_unc*(x)`` (QP costs
-    ``u'Hu + 2(Fx)'u``).  ``f_hard*`` is convex in x (the value function of a
-    parametric QP) and ``f_unc*(x) = -(Fx)' H^-1 (Fx)`` is concave, so over
-    the box both extremes sit at vertices, solved exactly (KKT verified).
+    ``u'Hu + 2(Fx)'u``).  The difference is the squared H-distance from the
+    unconstrained minimiser ``-H^-1 F x`` to the feasible set
+    ``{u : G u <= w + S x}``: a minimum over u of a function jointly convex
+    in (u, x) on a convex set, hence convex in x (``f_hard*`` alone is not:
+    where no bound is active it equals the concave ``f_unc*``).  Its maximum
+    over the box sits at a vertex, where both costs are solved exactly (KKT
+    verified).
     Returns ``(bound, detail)``: every softened bound is violated by at most
     ``bound`` (in its own units) at every state of the box.
     """
@@ -334,9 +339,9 @@ def soft_violation_bound(problem, weight, box_lo, box_hi):
     f_hard = np.einsum("si,ij,sj->s", U, H, U) + 2 * np.einsum("si,si->s", V @ F.T, U)
     FX = V @ F.T
     f_unc = -np.einsum("si,si->s", FX, np.linalg.solve(H, FX.T).T)
-    gap = max(0.0, float(f_hard.max() - f_unc.min()))
+    gap = max(0.0, float((f_hard - f_unc).max()))
     return float(np.sqrt(gap / weight)) * (1 + 1e-9), {
-        "weight": float(weight), "max_hard_cost": float(f_hard.max()), "min_unconstrained_cost": float(f_unc.min()),
+        "weight": float(weight), "max_cost_gap": gap,
         "vertices": int(V.shape[0]),
         "how": "weight ||s*||^2 <= f_hard*(x) - f_unc*(x), maximised over the box at its vertices"}
 

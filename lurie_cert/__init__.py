@@ -22,6 +22,7 @@ _LAZY = {
     "Recovery": "converse", "recover": "converse", "recover_from_network": "converse",
     "inverse_lqr": "converse", "gauge_basis": "converse",
     "PWALaw": "pwa", "pwa_from_samples": "pwa", "pwa_from_mpc": "pwa", "pwa_from_network": "pwa",
+    "ClosedLoop": "closed_loop", "ClosedLoopCertificate": "closed_loop", "certify_closed_loop": "closed_loop",
 }
 
 

@@ -10,7 +10,8 @@ from dataclasses import dataclass, field
 __all__ = ["Outcome", "COMMANDS"]
 
 # Order is the order of ``lurie-cert --help``.
-COMMANDS = ("condense", "evaluate", "certify", "synthesize", "build", "export", "recover", "example")
+COMMANDS = ("condense", "evaluate", "certify", "synthesize", "build", "export", "recover", "example",
+            "closed_loop")
 
 
 @dataclass

@@ -607,10 +607,11 @@ class _LoopSDP:
                 W = W + Eqg.T @ cp.diag(N) @ Epg
             self.N.append(N)
         self.tau = None
-        if self.theta > 0:
+        th = _theta_vector(loop, self.theta)
+        if th.any():
             self.tau = cp.Variable(nch, nonneg=True, name="tau")
             self.Ec = self.Ep.copy()
-            self.Ec[:, :nx] -= self.theta * C  # y - φ - θ C ξ
+            self.Ec[:, :nx] -= th[:, None] * C  # y - φ - θ_c C_c ξ
             W = W + self.Eq.T @ cp.diag(self.tau) @ self.Ec
         # z' W z = σ >= 0 along trajectories (in the region when θ > 0): the
         # supply of (LMI) in the convention of lurie_cert.multipliers.
@@ -637,8 +638,8 @@ class _LoopSDP:
             cons += [M >> self.eps * np.eye(dim), self.P >> self.eps * np.eye(nx),
                      L.T @ self.P @ L << self.t * np.eye(L.shape[1])]
             for c in range(nch):  # ellipsoid {ξ'Pξ <= 1} inside |θ C_c ξ| <= d_c (checked exactly later)
-                if self.theta > 0 and np.isfinite(dn[c]) and dn[c] > 0:
-                    row = (self.theta * C[c])[None, :]
+                if th[c] > 0:
+                    row = (th[c] * C[c])[None, :]
                     cons.append(cp.bmat([[self.P, row.T], [row, np.array([[dn[c] ** 2]])]]) >> 0)
             obj = cp.Minimize(self.t)
         self.problem = cp.Problem(obj, cons)
@@ -706,7 +707,7 @@ def supply_matrix(loop, point):
         W += (al[:, None] * Eq[idx]).T @ Nm @ (al[:, None] * Ep[idx])
     if point.get("tau") is not None and point["theta"] > 0:
         Ec = Ep.copy()
-        Ec[:, :nx] -= point["theta"] * loop.C
+        Ec[:, :nx] -= _theta_vector(loop, point["theta"])[:, None] * loop.C
         W += Eq.T @ np.diag(point["tau"]) @ Ec
     return 0.5 * (W + W.T)
 
@@ -952,15 +953,22 @@ def _x_radius(P, L, M, d):
     return r
 
 
+def _theta_vector(loop, theta):
+    """θ per channel: θ where the margin ``0 < d_c < inf``, else 0 (the global sector)."""
+    d = np.array([_margin_of(a, b) for a, b in zip(loop.lo, loop.hi)])
+    return np.where(np.isfinite(d) & (d > 0), float(theta), 0.0)
+
+
 def _region_level(loop, P, theta):
-    """Largest β with ``{ξ'Pξ <= β}`` inside every slab ``|θ C_c ξ| <= d_c`` (exact, numpy)."""
-    if theta <= 0:
+    """Largest β with ``{ξ'Pξ <= β}`` inside every slab ``|θ_c C_c ξ| <= d_c`` (exact, numpy)."""
+    th = _theta_vector(loop, theta)
+    if not th.any():
         return math.inf
     Pinv = np.linalg.inv(P)
     Pinv = 0.5 * (Pinv + Pinv.T)
     beta = math.inf
-    for c in range(loop.n_channels):
-        g = theta * loop.C[c]
+    for c in np.flatnonzero(th):
+        g = th[c] * loop.C[c]
         s = float(g @ Pinv @ g)
         if s <= 0:
             continue

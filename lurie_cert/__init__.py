@@ -3,7 +3,7 @@
 from . import errors as _errors
 from .errors import *  # noqa: F401,F403
 from .mpc import MPCProblem, QP, condense, as_qp
-from .exact import ExactSolution, solve_exact
+from .exact import ExactSolution, fixed_point, solve_exact
 from .network import ImplicitNetwork, implicit_network, scaling_vector, as_gain, unroll, UnrolledResult
 
 
@@ -22,11 +22,13 @@ _LAZY = {
     "Recovery": "converse", "recover": "converse", "recover_from_network": "converse",
     "inverse_lqr": "converse", "gauge_basis": "converse",
     "PWALaw": "pwa", "pwa_from_samples": "pwa", "pwa_from_mpc": "pwa", "pwa_from_network": "pwa",
+    "Verification": "verify", "verify_file": "verify", "verify_certificate": "verify",
+    "GainFile": "gainfile", "load_gain": "gainfile", "save_gain": "gainfile", "qp_fingerprint": "gainfile",
     "ClosedLoop": "closed_loop", "ClosedLoopCertificate": "closed_loop", "certify_closed_loop": "closed_loop",
 }
 
 
-__all__ = [*_errors.__all__, "MPCProblem", "QP", "condense", "as_qp", "ExactSolution", "solve_exact", "ImplicitNetwork",
+__all__ = [*_errors.__all__, "MPCProblem", "QP", "condense", "as_qp", "ExactSolution", "solve_exact", "fixed_point", "ImplicitNetwork",
            "implicit_network", "scaling_vector", "as_gain", "unroll", "UnrolledResult", *_LAZY]
 
 

@@ -3,7 +3,12 @@
 A thin layer: parse, call the public API (through one module per
 subcommand in :mod:`lurie_cert.commands`), format, and map exceptions to
 exit codes: 0 ok, 1 ran but not certified or refused with a reason, 2 bad
-input.  Bad input gets exactly one line on stderr, never a traceback.
+input.  Bad input gets exactly one line on stderr, never a traceback.  With
+``--json`` every outcome prints exactly one JSON object on stdout with at
+least ``status`` and ``reason``: the command's own (``ok``, ``certified``,
+``not_certified``, ``verified``, ``refused``, ``uncertified``, ...), or
+``bad_input`` (exit 2), ``not_certified``, ``solver_failure``, ``error`` or
+``internal_error`` (exit 1).
 """
 
 from __future__ import annotations
@@ -12,11 +17,13 @@ import argparse
 import importlib
 import json
 import sys
+import traceback
 
 import numpy as np
 
+from ._util import jsonable
 from .commands import COMMANDS
-from .errors import InfeasibleStateError, InputError, LurieCertError, NotCertifiable
+from .errors import InfeasibleStateError, InputError, LurieCertError, NotCertifiable, SolverFailure
 
 __all__ = ["main", "build_parser"]
 
@@ -25,7 +32,9 @@ class _Parser(argparse.ArgumentParser):
     """argparse with a one-line error and exit code 2."""
 
     def error(self, message):
-        raise InputError(f"{self.prog}: {message}")
+        # one prefix: "lurie-cert: error: build: ..." (the CLI adds "lurie-cert: error:")
+        where = self.prog[len("lurie-cert"):].strip() if self.prog.startswith("lurie-cert") else self.prog
+        raise InputError(f"{where}: {message}" if where else message)
 
 
 def build_parser():
@@ -49,34 +58,6 @@ def _version():
     from . import __version__
 
     return f"lurie-cert {__version__}"
-
-
-def _json_default(obj):
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
-def _clean(obj):
-    """Replace non-finite floats by None/strings so that the JSON is strict."""
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _clean(obj.tolist())
-    if isinstance(obj, (float, np.floating)):
-        f = float(obj)
-        if np.isnan(f):
-            return None
-        if np.isinf(f):
-            return "inf" if f > 0 else "-inf"
-        return f
-    return obj
 
 
 # Options whose values may start with "-" (argparse would read "-200:200,..."
@@ -106,21 +87,37 @@ def main(argv=None):
         outcome = args.func(args)
     except NotCertifiable as exc:
         if want_json:
-            print(json.dumps({"certified": False, "reason": exc.reason}))
+            print(json.dumps({"status": "not_certified", "certified": False, "reason": exc.reason}))
         print(f"lurie-cert: not certified: {exc.reason}", file=sys.stderr)
         return 1
     except (InputError, InfeasibleStateError) as exc:
+        if want_json:  # one JSON object for every outcome, bad input included
+            print(json.dumps({"status": "bad_input", "reason": _one_line(exc)}))
         print(f"lurie-cert: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except LurieCertError as exc:
+        if want_json:
+            status = "solver_failure" if isinstance(exc, SolverFailure) else "error"
+            print(json.dumps({"status": status, "reason": _one_line(exc)}))
         print(f"lurie-cert: error: {_one_line(exc)}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("lurie-cert: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug: still one JSON object for scripts, and the traceback for us
+        if want_json:
+            print(json.dumps({"status": "internal_error", "reason": f"{type(exc).__name__}: {_one_line(exc)}"}))
+        traceback.print_exc(file=sys.stderr)
+        print(f"lurie-cert: internal error (a bug, please report it): {type(exc).__name__}: {_one_line(exc)}",
+              file=sys.stderr)
+        return 1
     try:
         if getattr(args, "json", False):
-            print(json.dumps(_clean(outcome.data), default=_json_default, allow_nan=False))
+            data = dict(outcome.data)
+            # every outcome carries at least a status and a reason
+            data.setdefault("status", "ok" if outcome.code == 0 else "failed")
+            data.setdefault("reason", None)
+            print(json.dumps(jsonable(data), allow_nan=False))
         elif outcome.text:
             print(outcome.text)
         sys.stdout.flush()

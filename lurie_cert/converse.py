@@ -22,21 +22,30 @@ recovers costs that *reproduce the law*:
    member has ``Q ≻ 0``).  The family assumes a stationary cost-to-go
    (``P`` = DARE(Q, R)); the seed's ``P~`` is *not* DARE(Q~, R~), so the
    family only gives the starting point.
-3. **Refinement** over all of ``(Q, R, P)``, ``P`` a free terminal cost:
-   least squares on the re-solved MPC's first moves at the training states
-   (scipy ``least_squares``).  ``Q = L_Q L_Q'``, ``R = L_R L_R'`` with
-   ``L_R[0, 0] = 1`` (the scale, never identifiable, is fixed there),
-   ``P = L_P L_P'`` keep ``Q, P ⪰ 0`` and ``R ≻ 0``.  The MPC law is
-   piecewise affine in x and, on a fixed active set, smooth in the costs:
-   the Jacobian is the exact derivative of the active set's KKT system.
-4. **Validation**: the MPC is re-solved with the recovered costs
+3. **Noise** (issue 10): ``σ``, the standard deviation of the noise on
+   ``u0`` relative to the input range, is given or estimated from the data
+   (:func:`lurie_cert.pwa.pwa_with_noise`); it sets the piece tolerances, the
+   weight of the data in the fit and the reproduction test.  Inputs beyond
+   a bound by at most ``6σ`` are clipped (what the plant applies).
+4. **Refinement** over all of ``(Q, R, P)``, ``P`` a free terminal cost: a
+   maximum a posteriori fit of the re-solved MPC's first moves at the
+   training states, in units of ``σ``, with the prior ``P ≈ DARE(Q, R)``
+   where the data do not see ``P`` (``_converse_fit._refine`` says why this
+   prior and not a condition-number penalty).  ``Q = L_Q L_Q'``,
+   ``R = L_R L_R'`` with ``L_R[0, 0] = 1`` (the scale, never identifiable, is
+   fixed there), ``P = L_P L_P'`` keep ``Q, P ⪰ 0`` and ``R ≻ 0``.  The MPC
+   law is piecewise affine in x and, on a fixed active set, smooth in the
+   costs: the Jacobian is the exact derivative of the active set's KKT
+   system (the QP core :mod:`lurie_cert._qp`).
+5. **Validation**: the MPC is re-solved with the recovered costs
    (:meth:`MPCProblem.from_arrays` and :func:`solve_exact`) at held-out
-   states; the mismatch is relative to ``u_max - u_min`` (or the sample range
-   of u when unbounded).
-5. **Identifiability**: the rank of the Jacobian of the first moves with
-   respect to the entries of ``(Q, R, P)`` at the recovered costs.  Scale
-   is always in its kernel; any further kernel direction is a family of
-   costs the data cannot tell apart, and is reported with a reason.
+   states; errors are relative to ``u_max - u_min`` (or the sample range of
+   u when unbounded), and the data are *reproduced* when they are consistent
+   with the noise.
+6. **Identifiability**: the posterior covariance of the cost directions,
+   scale and gauge projected out; directions of ``(Q, R)`` the data do not
+   determine make the status "not identifiable", terminal-cost directions
+   set by the prior are reported.
 
 The returned costs are normalised to ``trace(R) = m``.
 """
@@ -48,6 +57,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
+from ._converse_fit import _identifiability, _refine, _Solver
+from ._converse_inverse import (InverseLQR, _canonical, equivalent_costs, gauge_basis, inverse_lqr,
+                                region_lmis)
 from .errors import DimensionError, InputError, SolverFailure
 from .mpc import QP, MPCProblem, condense
 from .pwa import PWALaw, input_scale, pwa_from_samples
@@ -65,11 +77,10 @@ __all__ = [
     "gauge_basis",
     "equivalent_costs",
     "check_saturation",
+    "clip_to_bounds",
+    "STATUSES",
     "model_iv",
 ]
-
-#: default target for "reproduces the law" (relative to the input range)
-MISMATCH_TARGET = 1e-4
 
 
 # --------------------------------------------------------------------------
@@ -169,22 +180,44 @@ def _samples_iv(X, U, model, *, min_samples=None):
     return X, U
 
 
-def check_saturation(U, model):
+def clip_to_bounds(U: np.ndarray, model, *, noise: float = 0.0) -> tuple[np.ndarray, int]:
+    """Clip inputs beyond the model's bounds by at most the noise; refuse larger violations.
+
+    The plant applies ``clip(u)``: a logged or fitted value a little beyond
+    a bound (a fitted network's 10.0000013 for ``u_max = 10``, measurement
+    noise on a saturated input) is what the plant would have clipped.  A
+    violation larger than ``max(1e-7, 6 noise)`` of the input range cannot
+    be noise: the model's bounds are then not the data's, and that is bad
+    input.  Returns ``(clipped U, number of entries clipped)``.
+    """
+    U = np.array(U, dtype=float)
+    scale = input_scale(U, model.u_min, model.u_max)
+    tol = max(1e-7, 6.0 * float(noise)) * scale
+    over = U - model.u_max[None, :]
+    under = model.u_min[None, :] - U
+    bad = (over > tol[None, :]) | (under > tol[None, :])
+    if bad.any():
+        r, j = (int(v[0]) for v in np.nonzero(bad))
+        side, bound, by = (("above", "u_max", over[r, j]) if over[r, j] > 0 else ("below", "u_min", under[r, j]))
+        val = model.u_max[j] if side == "above" else model.u_min[j]
+        raise InputError(f"sample {r + 1} has u[{j}] = {U[r, j]:.8g}, {by:.3g} {side} the model's bound "
+                         f"{bound} = {val:g} ({by / scale[j]:.1e} of the input range, more than the "
+                         f"{tol[j] / scale[j]:.1e} clipped as noise): the model's bounds do not match the data")
+    clipped = int(np.sum((over > 0) | (under > 0)))
+    return np.clip(U, model.u_min, model.u_max), clipped
+
+
+def check_saturation(U: np.ndarray, model, *, noise: float = 0.0) -> None:
     """Refuse data that saturate where the model has no bound, or outside its bounds.
 
     A saturation is a constant extreme value shared by many samples
-    (:func:`lurie_cert.pwa.detect_saturation`).
+    (:func:`lurie_cert.pwa.detect_saturation`).  Values beyond a bound by at
+    most the noise are clipped first (:func:`clip_to_bounds`).
     """
     from .pwa import detect_saturation
 
+    U, _ = clip_to_bounds(U, model, noise=noise)
     scale = input_scale(U, model.u_min, model.u_max)
-    for j in range(model.m):
-        hi_bad = U[:, j] > model.u_max[j] + 1e-7 * scale[j]
-        lo_bad = U[:, j] < model.u_min[j] - 1e-7 * scale[j]
-        if hi_bad.any() or lo_bad.any():
-            r = int(np.flatnonzero(hi_bad | lo_bad)[0])
-            raise InputError(f"sample {r + 1} has u[{j}] = {U[r, j]:.6g}, outside the model's bounds "
-                             f"[{model.u_min[j]:g}, {model.u_max[j]:g}]")
     for j, val, cnt, side in detect_saturation(U):
         bound = model.u_max[j] if side > 0 else model.u_min[j]
         if not np.isfinite(bound):
@@ -197,461 +230,43 @@ def check_saturation(U, model):
 
 
 # --------------------------------------------------------------------------
-# batched exact MPC solve with warm-started active sets, and its derivative
-# --------------------------------------------------------------------------
-
-class _Solver:
-    """Exact first moves of the MPC at a batch of states, for many costs.
-
-    Active sets are warm-started from the previous call; each state's KKT
-    point is verified (dual sign, primal feasibility) and corrected by
-    primal-dual active-set steps, with :func:`solve_exact` as the fallback.
-    """
-
-    def __init__(self, model, X):
-        self.model = model
-        self.X = X
-        qp = model.qp0
-        self.rows = np.asarray(qp.network_rows)
-        self.G = np.asarray(qp.G)[self.rows]
-        self.Su = np.asarray(qp.S_u)[self.rows]
-        self.w = np.asarray(qp.w)[self.rows]
-        self.b = X @ self.Su.T + self.w  # (s, c)
-        self.active = [() for _ in range(X.shape[0])]
-
-    def _kkt(self, H, act):
-        nu, k = H.shape[0], len(act)
-        K = np.zeros((nu + k, nu + k))
-        K[:nu, :nu] = H
-        if k:
-            GA = self.G[list(act)]
-            K[:nu, nu:] = GA.T
-            K[nu:, :nu] = GA
-        return K
-
-    def _ok(self, u, lam, act, b):
-        tol_p = 1e-9 * max(1.0, np.abs(b).max(initial=0))
-        tol_d = 1e-9 * max(1.0, np.abs(lam).max(initial=0))
-        if np.any(lam < -tol_d):
-            return False
-        return not np.any(self.G @ u - b > tol_p)
-
-    def solve(self, H, F):
-        X, s = self.X, self.X.shape[0]
-        nu = H.shape[0]
-        U = np.zeros((s, nu))
-        groups = {}
-        for i, a in enumerate(self.active):
-            groups.setdefault(a, []).append(i)
-        fixes = []
-        for act, idx in groups.items():
-            idx = np.array(idx)
-            K = self._kkt(H, act)
-            rhs = np.zeros((K.shape[0], idx.size))
-            rhs[:nu] = -(X[idx] @ F.T).T
-            if act:
-                rhs[nu:] = self.b[idx][:, list(act)].T
-            if act and np.linalg.matrix_rank(self.G[list(act)]) < len(act):
-                fixes.extend(idx.tolist())
-                continue
-            try:
-                sol = np.linalg.solve(K, rhs)
-            except np.linalg.LinAlgError:
-                fixes.extend(idx.tolist())
-                continue
-            Ug, Lg = sol[:nu].T, sol[nu:].T  # (g, nu), (g, k)
-            bg = self.b[idx]
-            tol_p = 1e-9 * np.maximum(1.0, np.abs(bg).max(axis=1, initial=0))
-            tol_d = 1e-9 * np.maximum(1.0, np.abs(Lg).max(axis=1, initial=0))
-            good = np.all(Lg >= -tol_d[:, None], axis=1) & np.all(Ug @ self.G.T - bg <= tol_p[:, None], axis=1)
-            U[idx[good]] = Ug[good]
-            fixes.extend(idx[~good].tolist())
-        for i in fixes:
-            U[i], self.active[i] = self._fix(H, F, i)
-        return U
-
-    def _fix(self, H, F, i):
-        x, b = self.X[i], self.b[i]
-        nu = H.shape[0]
-        act = set(self.active[i])
-        seen = set()
-        for _ in range(3 * len(self.rows) + 5):
-            key = tuple(sorted(act))
-            if key in seen:
-                break
-            seen.add(key)
-            K = self._kkt(H, key)
-            rhs = np.r_[-F @ x, b[list(key)]]
-            try:
-                sol = np.linalg.solve(K, rhs)
-            except np.linalg.LinAlgError:
-                break
-            u, lam = sol[:nu], sol[nu:]
-            if self._ok(u, lam, key, b):
-                return u, key
-            tol_d = 1e-9 * max(1.0, np.abs(lam).max(initial=0))
-            drop = {key[j] for j in range(len(key)) if lam[j] < -tol_d}
-            viol = set(np.flatnonzero(self.G @ u - b > 1e-9 * max(1.0, np.abs(b).max())).tolist())
-            act = (act - drop) | viol
-        from .exact import solve_exact
-
-        qp = QP(H, F, self.G, self.Su, self.w, self.model.m)
-        try:
-            sol = solve_exact(qp, x[None, :])
-        except SolverFailure:
-            # badly conditioned trial costs inside the fit: take the interior-point
-            # solution as it is (this trial point is only compared, never returned)
-            from .exact import _clarabel_solve
-
-            _, u, z = _clarabel_solve(2.0 * H, 2.0 * (F @ x), self.G, b)
-            lam = 0.5 * np.asarray(z)
-            cand = np.flatnonzero(lam > 1e-8 * max(1.0, np.abs(lam).max(initial=0)))
-            return np.asarray(u), self._independent(cand[np.argsort(-lam[cand])])
-        if not sol.feasible[0]:
-            raise InputError(f"the MPC is infeasible at training state {i + 1}: {sol.reason[0]}")
-        lam = np.asarray(sol.lam)[0]
-        cand = np.flatnonzero(lam > 1e-10 * max(1.0, np.abs(lam).max()))
-        return np.asarray(sol.u)[0], self._independent(cand[np.argsort(-lam[cand])])
-
-    def _independent(self, rows):
-        """Keep rows (in the order given) while they stay linearly independent; sorted."""
-        keep = []
-        for r in rows:
-            trial = keep + [int(r)]
-            if np.linalg.matrix_rank(self.G[trial]) == len(trial):
-                keep = trial
-        return tuple(sorted(keep))
-
-    def derivative(self, H, F, U, dHs, dFs):
-        """d u0 / dθ_k at each state (s, m, p), on the current active sets.
-
-        On a fixed active set the KKT system ``[H G_A'; G_A 0] [u; λ] =
-        [-F x; b_A(x)]`` is smooth in the costs; differentiating it gives
-        ``K [du; dλ] = -[dH u + dF x; 0]`` (G and b do not depend on the costs).
-        """
-        X, s, m = self.X, self.X.shape[0], self.model.m
-        nu, p = H.shape[0], len(dHs)
-        dH = np.asarray(dHs)  # (p, nu, nu)
-        dF = np.asarray(dFs)  # (p, nu, n)
-        out = np.zeros((s, m, p))
-        groups = {}
-        for i, a in enumerate(self.active):
-            groups.setdefault(a, []).append(i)
-        for act, idx in groups.items():
-            idx = np.array(idx)
-            K = self._kkt(H, act)
-            T = np.einsum("kab,gb->akg", dH, U[idx]) + np.einsum("kab,gb->akg", dF, X[idx])
-            rhs = np.zeros((K.shape[0], p * idx.size))
-            rhs[:nu] = -T.reshape(nu, p * idx.size)
-            try:
-                sol = np.linalg.solve(K, rhs)
-            except np.linalg.LinAlgError:
-                sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
-            out[idx] = sol[:m].reshape(m, p, idx.size).transpose(2, 0, 1)
-        return out
-
-
-# --------------------------------------------------------------------------
-# parametrisations
-# --------------------------------------------------------------------------
-
-def _sym_basis(k):
-    out = []
-    for i in range(k):
-        for j in range(i + 1):
-            E = np.zeros((k, k))
-            E[i, j] = E[j, i] = 1.0
-            out.append(E)
-    return out
-
-
-def _tril_index(k):
-    return [(i, j) for i in range(k) for j in range(i + 1)]
-
-
-class _Cholesky:
-    """θ -> (Q, R, P) with Q = LQ LQ', R = LR LR' (LR[0,0] = 1), P = LP LP'."""
-
-    def __init__(self, n, m):
-        self.n, self.m = n, m
-        self.iq = _tril_index(n)
-        self.ir = _tril_index(m)[1:]
-        self.ip = _tril_index(n)
-        self.size = len(self.iq) + len(self.ir) + len(self.ip)
-
-    def _split(self, th):
-        a, b = len(self.iq), len(self.ir)
-        LQ = np.zeros((self.n, self.n))
-        LR = np.zeros((self.m, self.m))
-        LP = np.zeros((self.n, self.n))
-        for v, (i, j) in zip(th[:a], self.iq):
-            LQ[i, j] = v
-        LR[0, 0] = 1.0
-        for v, (i, j) in zip(th[a:a + b], self.ir):
-            LR[i, j] = v
-        for v, (i, j) in zip(th[a + b:], self.ip):
-            LP[i, j] = v
-        return LQ, LR, LP
-
-    def matrices(self, th):
-        LQ, LR, LP = self._split(th)
-        return LQ @ LQ.T, LR @ LR.T, LP @ LP.T
-
-    def derivatives(self, th):
-        """List of (dQ, dR, dP) for each parameter."""
-        LQ, LR, LP = self._split(th)
-        out = []
-        Zn, Zm = np.zeros((self.n, self.n)), np.zeros((self.m, self.m))
-        for (i, j) in self.iq:
-            E = np.zeros((self.n, self.n))
-            E[i, j] = 1.0
-            out.append((E @ LQ.T + LQ @ E.T, Zm, Zn))
-        for (i, j) in self.ir:
-            E = np.zeros((self.m, self.m))
-            E[i, j] = 1.0
-            out.append((Zn, E @ LR.T + LR @ E.T, Zn))
-        for (i, j) in self.ip:
-            E = np.zeros((self.n, self.n))
-            E[i, j] = 1.0
-            out.append((Zn, Zm, E @ LP.T + LP @ E.T))
-        return out
-
-    def from_matrices(self, Q, R, P):
-        R = 0.5 * (R + R.T)
-        c = R[0, 0]
-        Q, R, P = Q / c, R / c, P / c
-        LQ, LR, LP = (_chol_psd(M) for M in (Q, R, P))
-        return np.r_[[LQ[i, j] for i, j in self.iq], [LR[i, j] for i, j in self.ir],
-                     [LP[i, j] for i, j in self.ip]]
-
-
-def _chol_psd(M):
-    M = 0.5 * (M + M.T)
-    k = M.shape[0]
-    eps = 1e-10 * max(1.0, np.abs(M).max())
-    try:
-        return np.linalg.cholesky(M + eps * np.eye(k))
-    except np.linalg.LinAlgError:
-        w, V = np.linalg.eigh(M)
-        S = V * np.sqrt(np.maximum(w, 0))
-        # lower-triangular factor with the same product: QR of S'
-        r = np.linalg.qr(S.T, mode="r")
-        L = r.T
-        return L * np.sign(np.where(np.diag(L) == 0, 1, np.diag(L)))[None, :]
-
-
-# --------------------------------------------------------------------------
-# inverse LQR on the interior piece
-# --------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class InverseLQR:
-    """Inverse LQR of an interior gain ``E`` (discrete time, stationary cost-to-go).
-
-    Attributes
-    ----------
-    Q, R, P : the member chosen (``P`` is then DARE(Q, R))
-    family_dimension : dimension of the family of (Q, R, P) solving the
-        inverse-LQR equations, modulo scale
-    basis : tuple of (P_k, R_k) spanning the linear family (Q follows)
-    alpha : the minimised upper bound in ``I ⪯ blkdiag(Q, R) ⪯ αI``
-    normalisation : "Q, R >= I" (the spec's), "R >= I" (when no member has
-        Q ≻ 0), or "relaxed" (no member with Q ⪰ 0: Q fitted, not exact)
-    residual : largest residual of the two equations, relative
-    """
-
-    Q: np.ndarray
-    R: np.ndarray
-    P: np.ndarray
-    family_dimension: int
-    basis: tuple
-    alpha: float
-    normalisation: str
-    residual: float
-
-    def contains(self, Q, R, P, *, rtol=1e-6):
-        """Whether (Q, R, P), up to scale, lies in the family."""
-        return _family_distance(self.basis, R, P, Q, self._A, self._B, self._E) <= rtol
-
-    _A: np.ndarray = field(default=None, repr=False)
-    _B: np.ndarray = field(default=None, repr=False)
-    _E: np.ndarray = field(default=None, repr=False)
-
-
-def _gain_residual(A, B, E, P, R):
-    return (R + B.T @ P @ B) @ E + B.T @ P @ A
-
-
-def _q_of(A, B, E, P, R):
-    AE = A + B @ E
-    Q = P - AE.T @ P @ AE - E.T @ R @ E
-    return 0.5 * (Q + Q.T)
-
-
-def _family_distance(basis, R, P, Q, A, B, E):
-    """Relative distance of (P, R) from the span of the basis, and of Q from its formula."""
-    v = np.r_[P.ravel(), R.ravel()]
-    Bm = np.array([np.r_[Pk.ravel(), Rk.ravel()] for Pk, Rk in basis]).T
-    if Bm.size == 0:
-        return np.inf
-    c = np.linalg.lstsq(Bm, v, rcond=None)[0]
-    d1 = np.linalg.norm(Bm @ c - v) / max(np.linalg.norm(v), 1e-300)
-    Qf = _q_of(A, B, E, P, R)
-    d2 = np.linalg.norm(Qf - Q) / max(np.linalg.norm(Q) + np.linalg.norm(P), 1e-300)
-    return max(d1, d2)
-
-
-def inverse_lqr(A, B, E, *, rank_rtol=1e-8):
-    """Inverse LQR for the interior gain ``u = E x`` (discrete time).
-
-    Solves ``(R + B'PB) E = -B'PA``, ``Q = P - A_E'PA_E - E'RE``
-    (``A_E = A + BE``) with ``Q ⪰ 0``, ``R ≻ 0``, normalised by
-    ``I ⪯ blkdiag(Q, R) ⪯ αI``, α minimised (a small SDP, Clarabel; the
-    solution is re-checked in numpy).  The family dimension is the
-    dimension of the solution space of the linear equations less one (the
-    scale): for ``n`` states and ``m`` inputs it is generically
-    ``n(n+1)/2 + m(m+1)/2 - nm - 1`` (0 for a scalar system: the ratio Q/R
-    is fixed by the gain).
-
-    Returns
-    -------
-    InverseLQR
-    """
-    import cvxpy as cp
-
-    A = np.atleast_2d(np.asarray(A, float))
-    B = np.asarray(B, float).reshape(A.shape[0], -1)
-    E = np.atleast_2d(np.asarray(E, float))
-    n, m = B.shape
-    if E.shape != (m, n):
-        raise DimensionError(f"E must have shape {(m, n)}, found {E.shape}")
-    bp, br = _sym_basis(n), _sym_basis(m)
-    cols = [_gain_residual(A, B, E, Pk, np.zeros((m, m))).ravel() for Pk in bp]
-    cols += [_gain_residual(A, B, E, np.zeros((n, n)), Rk).ravel() for Rk in br]
-    M = np.array(cols).T  # (mn, d)
-    _, sv, Vt = np.linalg.svd(M)
-    rank = int(np.sum(sv > rank_rtol * max(sv.max(initial=0), 1e-300)))
-    kernel = Vt[rank:].T  # (d, k)
-    k = kernel.shape[1]
-    basis = []
-    for c in kernel.T:
-        Pk = sum(ci * Bk for ci, Bk in zip(c[:len(bp)], bp))
-        Rk = sum(ci * Bk for ci, Bk in zip(c[len(bp):], br))
-        basis.append((Pk, Rk))
-    if k == 0:
-        raise InputError("the interior gain is not the optimal gain of any cost: the inverse-LQR "
-                         "equations have only the zero solution")
-    AE = A + B @ E
-    c = cp.Variable(k)
-    alpha = cp.Variable()
-    P = sum(c[i] * basis[i][0] for i in range(k))
-    R = sum(c[i] * basis[i][1] for i in range(k))
-    Q = P - AE.T @ P @ AE - E.T @ R @ E
-    Qs, Rs, Ps = (0.5 * (Q + Q.T), 0.5 * (R + R.T), 0.5 * (P + P.T))
-    blk = cp.bmat([[Qs, np.zeros((n, m))], [np.zeros((m, n)), Rs]])
-    attempts = [
-        ("Q, R >= I", [blk >> np.eye(n + m), blk << alpha * np.eye(n + m), Ps >> 0]),
-        ("R >= I", [Qs >> 0, Rs >> np.eye(m), blk << alpha * np.eye(n + m), Ps >> 0]),
-    ]
-    for name, cons in attempts:
-        prob = cp.Problem(cp.Minimize(alpha), cons)
-        try:
-            prob.solve(solver="CLARABEL")
-        except cp.error.SolverError:
-            continue
-        if prob.status in ("optimal", "optimal_inaccurate") and c.value is not None:
-            cv = c.value
-            Pv = sum(cv[i] * basis[i][0] for i in range(k))
-            Rv = sum(cv[i] * basis[i][1] for i in range(k))
-            Pv, Rv = 0.5 * (Pv + Pv.T), 0.5 * (Rv + Rv.T)
-            Qv = _q_of(A, B, E, Pv, Rv)
-            # re-check in numpy; the normalisation bound may be slightly violated
-            ok = (np.linalg.eigvalsh(Qv).min() >= -1e-7 * np.abs(Qv).max()
-                  and np.linalg.eigvalsh(Rv).min() > 0 and np.linalg.eigvalsh(Pv).min() >= -1e-7 * np.abs(Pv).max())
-            if ok:
-                res = np.abs(_gain_residual(A, B, E, Pv, Rv)).max() / max(1.0, np.abs(Pv).max())
-                return InverseLQR(Qv, Rv, Pv, k - 1, tuple(basis), float(alpha.value), name, float(res),
-                                  A, B, E)
-    # no member with Q >= 0: keep the gain equation, fit Q (the cost-to-go is then not stationary)
-    Qv_ = cp.Variable((n, n), symmetric=True)
-    prob = cp.Problem(cp.Minimize(cp.sum_squares(Qv_ - Q) + 1e-6 * alpha),
-                      [Qv_ >> 0, Rs >> np.eye(m), Ps >> 0, blk << alpha * np.eye(n + m)])
-    try:
-        prob.solve(solver="CLARABEL")
-    except cp.error.SolverError as exc:
-        raise SolverFailure(f"inverse LQR: the relaxed SDP failed ({exc})") from None
-    if c.value is None:
-        raise SolverFailure(f"inverse LQR: the relaxed SDP returned status {prob.status}")
-    cv = c.value
-    Pv = sum(cv[i] * basis[i][0] for i in range(k))
-    Rv = sum(cv[i] * basis[i][1] for i in range(k))
-    Pv, Rv = 0.5 * (Pv + Pv.T), 0.5 * (Rv + Rv.T)
-    Qv = 0.5 * (Qv_.value + Qv_.value.T)
-    res = np.abs(Qv - _q_of(A, B, E, Pv, Rv)).max() / max(1.0, np.abs(Pv).max())
-    return InverseLQR(Qv, Rv, Pv, k - 1, tuple(basis), float(alpha.value), "relaxed", float(res), A, B, E)
-
-
-# --------------------------------------------------------------------------
-# the paper's region LMIs, with the right signs
-# --------------------------------------------------------------------------
-
-def region_lmis(A, B, gains, Q, R, *, margin=1e-9):
-    """Check the region LMIs of the paper's section 5 for given (Q, R).
-
-    For each unsaturated piece gain ``E_i`` (``Φ_i = A + B E_i``) find
-    ``P_i ≻ 0`` with ``Φ_i' P_i Φ_i - P_i ⪯ -(Q + E_i' R E_i)``.  The paper
-    prints ``P_i, Q, R ≺ 0`` and ``≻`` in the LMI (eq:LMI_partition); with
-    those signs the condition is not a decrease condition.  With the right
-    signs it holds for any stabilising gain once ``Q, R`` are small enough,
-    so it is a check, not a recovery.  Each LMI is a Lyapunov equation:
-    it is feasible iff ``Φ_i`` is Schur, and ``P_i`` solves it.
-
-    Returns a list of ``(feasible, P_i)``.
-    """
-    A = np.asarray(A, float)
-    B = np.asarray(B, float).reshape(A.shape[0], -1)
-    out = []
-    for E in gains:
-        Phi = A + B @ np.asarray(E, float)
-        if np.max(np.abs(np.linalg.eigvals(Phi))) >= 1 - margin:
-            out.append((False, None))
-            continue
-        W = Q + E.T @ R @ E
-        Pi = scipy.linalg.solve_discrete_lyapunov(Phi.T, W + margin * np.eye(A.shape[0]))
-        Pi = 0.5 * (Pi + Pi.T)
-        lhs = Phi.T @ Pi @ Phi - Pi + W
-        ok = np.linalg.eigvalsh(lhs).max() <= 1e-9 * max(1.0, np.abs(Pi).max()) and np.linalg.eigvalsh(Pi).min() > 0
-        out.append((bool(ok), Pi))
-    return out
-
-
-# --------------------------------------------------------------------------
 # validation
 # --------------------------------------------------------------------------
 
-def validate(model, Q, R, P, X, U, *, u_scale=None):
+def validate(model, Q: np.ndarray, R: np.ndarray, P: np.ndarray, X: np.ndarray, U: np.ndarray, *,
+             u_scale: np.ndarray | None = None, rms: bool = False):
     """Re-solve the MPC with (Q, R, P) at X and return the relative first-move mismatch.
 
     The mismatch is ``max |u0 - U| / (u_max - u_min)`` per input (the
     sample range of ``U`` for an unbounded input), maximised over states
-    and inputs.
+    and inputs; with ``rms=True`` the pair ``(max, RMS)``.  Every first move
+    is an exact, KKT-verified solution (:func:`lurie_cert.exact.solve_exact`);
+    an infeasible state gives ``inf``.
     """
     from .exact import solve_exact
 
     mdl = model if isinstance(model, _Model) else model_iv(model)
     X = np.atleast_2d(np.asarray(X, float))
     U = np.asarray(U, float).reshape(X.shape[0], mdl.m)
+    if not X.shape[0]:
+        return (float("nan"), float("nan")) if rms else float("nan")
     prob = mdl.problem(Q, R, P)
     sol = solve_exact(prob, X)
     if not np.all(sol.feasible):
-        return np.inf
+        return (np.inf, np.inf) if rms else np.inf
     scale = input_scale(U, mdl.u_min, mdl.u_max) if u_scale is None else u_scale
-    return float((np.abs(np.asarray(sol.u)[:, :mdl.m] - U) / scale).max(initial=0))
+    err = (np.asarray(sol.u)[:, :mdl.m] - U) / scale
+    worst = float(np.abs(err).max(initial=0))
+    return (worst, float(np.sqrt(np.mean(err ** 2)))) if rms else worst
 
 
 # --------------------------------------------------------------------------
 # the result
 # --------------------------------------------------------------------------
+
+#: statuses of a recovery, and the exit code of ``lurie-cert recover`` for each
+STATUSES = {"reproduced": 0, "not identifiable": 1, "not reproduced": 1, "solver_failure": 1}
+
 
 @dataclass(frozen=True)
 class Recovery:
@@ -668,12 +283,17 @@ class Recovery:
     mismatch_train : the same on the training states
     family_dimension : dimension (modulo scale) of the inverse-LQR family of
         the interior piece (None if no interior piece was found)
-    unidentified_dimension : dimension of the costs the data cannot tell
-        apart at the recovered point, beyond scale and gauge (0: identified)
+    unidentified_dimension : directions of ``(Q, R)``, beyond scale and
+        gauge, that the data do not determine to ``IDENTIFY_TOL`` (0: Q and R
+        identified)
     pieces : tuple of :class:`~lurie_cert.pwa.Piece`
-    reason : why the costs are not identifiable or not reproduced (None if they are)
+    reason : why the costs are not identifiable or not reproduced, or what
+        the prior (not the data) decided; None when there is nothing to add
     fitting_residuals : largest fitting residual of each piece (relative)
-    status : "identified", "weakly identified", "not identifiable" or "not reproduced"
+    status : "reproduced" (the re-solved MPC reproduces the data within the
+        noise, and the data determine Q and R), "not identifiable" (it
+        reproduces them, but so do other stage costs), "not reproduced" (no
+        cost found reproduces the data within the noise) or "solver_failure"
     interior : :class:`InverseLQR` of the interior piece (or None)
     initial_mismatch : held-out mismatch of the inverse-LQR member (P the
         stationary cost-to-go, i.e. DARE(Q, R)) before the refinement
@@ -681,10 +301,24 @@ class Recovery:
         singular direction: RMS change of u0, as a share of the input range,
         per 100 % change of the costs (zero for scale and the gauge)
     gauge_dimension : dimension of the gauge (never identifiable, like scale)
-    weak_directions : directions determined only to worse than ``weak_tol``
-        (relative) by these data
-    cost_uncertainty : worst relative uncertainty of an identifiable cost
-        direction: RMS fit residual / its sensitivity
+    cost_uncertainty : largest standard deviation (relative) of a direction
+        of ``(Q, R)`` beyond scale and gauge, given the noise
+    terminal_uncertainty : the same for ``P`` (bounded by the prior)
+    prior_directions : cost directions where the prior ``P ≈ DARE(Q, R)``
+        carries more information than the data (there the prior sets P)
+    noise : standard deviation of the noise on u, relative to the input range
+    noise_source : "given", "estimated" (local affine fits), "network (exact)"
+        (our networks: exact up to their certified error) or "estimated
+        (fitted network)" (a feed-forward ReLU network's outputs)
+    noise_floor : the noise assumed for exact data (rounding of the data and
+        of the re-solved QPs); the fit and the tests use ``max(noise,
+        noise_floor)``
+    mismatch_rms, residual_rms : RMS error on the held-out and the training
+        states, relative
+    tolerance : the largest held-out error still consistent with the noise
+        (see :func:`recover`)
+    duplicates : sample rows dropped as exact duplicates
+    clipped : entries of u beyond a bound by at most the noise, clipped
     """
 
     Q: np.ndarray
@@ -706,9 +340,18 @@ class Recovery:
     singular_values: np.ndarray = field(default=None, repr=False)
     evaluations: int = 0
     gauge_dimension: int = 0
-    weak_directions: int = 0
     model: object = field(default=None, repr=False)
     cost_uncertainty: float = float("nan")
+    terminal_uncertainty: float = float("nan")
+    prior_directions: int = 0
+    noise: float = 0.0
+    noise_source: str = "estimated"
+    noise_floor: float = 0.0
+    mismatch_rms: float = float("nan")
+    residual_rms: float = float("nan")
+    tolerance: float = float("nan")
+    duplicates: int = 0
+    clipped: int = 0
 
     def __post_init__(self):
         for a in (self.Q, self.R, self.P, self.fitting_residuals, self.singular_values):
@@ -716,8 +359,13 @@ class Recovery:
                 a.setflags(write=False)
 
     @property
+    def reproduced(self):
+        """Whether the re-solved MPC reproduces the data within the noise (Q, R may still be a family)."""
+        return self.status in ("reproduced", "not identifiable")
+
+    @property
     def identified(self):
-        return self.reason is None
+        return self.status == "reproduced"
 
     def contains(self, Q, R, P, *, rtol=1e-8):
         """Whether (Q, R, P) gives the same law as the recovered costs (same QP up to scale)."""
@@ -725,22 +373,30 @@ class Recovery:
 
     def to_json(self):
         return {
+            "status": self.status, "reason": self.reason,
             "Q": self.Q.tolist(), "R": self.R.tolist(), "P": self.P.tolist(),
-            "mismatch": float(self.mismatch), "mismatch_train": float(self.mismatch_train),
+            "noise": float(self.noise), "noise_source": self.noise_source,
+            "noise_floor": float(self.noise_floor),
+            "mismatch": float(self.mismatch), "mismatch_rms": float(self.mismatch_rms),
+            "mismatch_train": float(self.mismatch_train), "residual_rms": float(self.residual_rms),
+            "tolerance": float(self.tolerance),
             "family_dimension": self.family_dimension,
             "unidentified_dimension": int(self.unidentified_dimension),
             "gauge_dimension": int(self.gauge_dimension),
-            "weak_directions": int(self.weak_directions),
+            "prior_directions": int(self.prior_directions),
             "cost_uncertainty": float(self.cost_uncertainty),
+            "terminal_uncertainty": float(self.terminal_uncertainty),
             "pieces": len(self.pieces),
             "piece_kinds": {k: sum(p.kind == k for p in self.pieces)
                             for k in ("interior", "affine", "partly saturated", "saturated")},
-            "reason": self.reason, "status": self.status,
             "fitting_residual_max": float(np.max(self.fitting_residuals, initial=0.0)),
             "unassigned_samples": int(self.law.unassigned) if self.law is not None else 0,
             "initial_mismatch": float(self.initial_mismatch),
             "train": int(self.train), "held_out": int(self.held_out),
+            "duplicates": int(self.duplicates), "clipped": int(self.clipped),
+            "evaluations": int(self.evaluations),
             "normalisation": "best-conditioned blkdiag(Q, R) within scale and gauge, trace(R) = m",
+            "prior": "P - DARE(Q, R) ~ 100 % of |DARE(Q, R)|, where the data do not determine P",
         }
 
     def summary(self):
@@ -752,8 +408,14 @@ class Recovery:
                  f"  pieces: {len(self.pieces)} ({', '.join(f'{v} {kk}' for kk, v in k.items())}; "
                  f"largest fitting residual {np.max(self.fitting_residuals, initial=0):.2e})",
                  f"  Q = {mat(self.Q)}", f"  R = {mat(self.R)}", f"  P = {mat(self.P)}",
-                 f"  mismatch on {self.held_out} held-out states: {self.mismatch:.3e} of the input range "
-                 f"(training, {self.train} states: {self.mismatch_train:.3e})"]
+                 f"  noise: {self.noise:.2e} of the input range ({self.noise_source})",
+                 f"  error on {self.held_out} held-out states: max {self.mismatch:.3e}, RMS "
+                 f"{self.mismatch_rms:.3e} of the input range (consistent with the noise up to max "
+                 f"{self.tolerance:.2e}; training, {self.train} states: max {self.mismatch_train:.3e}, RMS "
+                 f"{self.residual_rms:.3e})"]
+        if np.isfinite(self.cost_uncertainty):
+            lines.append(f"  Q, R determined to ±{self.cost_uncertainty:.1e} (relative, one standard deviation; "
+                         f"P to ±{self.terminal_uncertainty:.1e})")
         if self.family_dimension is not None:
             lines.append(f"  inverse-LQR family of the interior piece: dimension {self.family_dimension} "
                          "(modulo scale)")
@@ -763,6 +425,9 @@ class Recovery:
         if self.gauge_dimension:
             lines.append(f"  never identifiable: scale and a {self.gauge_dimension}-dimensional gauge "
                          "(Q + S - A'SA, R - B'SB, P + S with B'SA = 0 gives the same QP)")
+        if self.duplicates or self.clipped:
+            lines.append(f"  data: {self.duplicates} duplicate rows dropped, {self.clipped} inputs beyond a "
+                         "bound by at most the noise clipped")
         if self.reason:
             lines.append(f"  reason: {self.reason}")
         return "\n".join(lines)
@@ -772,155 +437,61 @@ class Recovery:
 # recovery
 # --------------------------------------------------------------------------
 
-def _split(s, holdout, seed):
+#: noise assumed for exact data, relative to the input range: the rounding of
+#: the data and of the re-solved QPs, amplified by the fit's conditioning
+NOISE_FLOOR = 1e-9
+#: the floor of the reproduction test for exact data (relative): laws that
+#: differ by less are not told apart by any test here
+REPRODUCE_FLOOR = 1e-6
+#: a direction of (Q, R) whose standard deviation exceeds this (relative) is
+#: not determined by the data
+IDENTIFY_TOL = 0.1
+
+
+def _dedupe(X, U):
+    """Drop exact duplicate rows (x, u); returns (X, U, dropped, group of each row by state)."""
+    XU = np.c_[X, U]
+    _, first = np.unique(XU, axis=0, return_index=True)
+    first = np.sort(first)
+    X, U = X[first], U[first]
+    _, group = np.unique(X, axis=0, return_inverse=True)
+    return X, U, XU.shape[0] - first.size, np.asarray(group).reshape(-1)
+
+
+def _split(s, holdout, seed, groups=None):
+    """Train / held-out indices; rows of one state (``groups``) never straddle the split."""
+    groups = np.arange(s) if groups is None else np.asarray(groups)
+    labels = np.unique(groups)
     rng = np.random.default_rng(seed)
-    perm = rng.permutation(s)
-    h = int(round(holdout * s))
-    h = min(max(h, 1 if s > 1 else 0), s - 1) if holdout > 0 else 0
-    return np.sort(perm[h:]), np.sort(perm[:h])
+    perm = rng.permutation(labels.size)
+    h = int(round(holdout * labels.size))
+    h = min(max(h, 1 if labels.size > 1 else 0), labels.size - 1) if holdout > 0 else 0
+    held = np.isin(groups, labels[perm[:h]])
+    return np.flatnonzero(~held), np.flatnonzero(held)
 
 
-def _sym_coords(n, m):
-    """Basis of (dQ, dR, dP) directions: every symmetric entry."""
-    out = []
-    Zn, Zm = np.zeros((n, n)), np.zeros((m, m))
-    for E in _sym_basis(n):
-        out.append((E, Zm, Zn))
-    for E in _sym_basis(m):
-        out.append((Zn, E, Zn))
-    for E in _sym_basis(n):
-        out.append((Zn, Zm, E))
-    return out
+def max_tolerance(noise: float, count: int) -> float:
+    """Largest error among ``count`` samples still consistent with Gaussian noise ``noise``.
 
-
-def gauge_basis(A, B):
-    """Cost changes that no MPC law can see: ``(S - A'SA, -B'SB, S)`` with ``B'SA = 0``.
-
-    Adding ``x'Sx - x+'Sx+`` to every stage cost telescopes to
-    ``x_0'Sx_0 - x_N'Sx_N``: a constant plus a terminal term.  With
-    ``B'SA = 0`` the added stage term has no ``x'u`` cross term, so it is
-    ``x'(S - A'SA)x - u'B'SBu``: a change of ``Q`` and ``R``, and ``S`` moves
-    to ``P``.  The condensed QP (H, F) is unchanged, so the law is unchanged
-    everywhere, for every horizon and every constraint.  With ``A``
-    invertible, ``B'SA = 0`` means ``SB = 0``: the dimension is
-    ``(n - m)(n - m + 1) / 2`` (1 for the seed example).
+    ``(z + 1) noise`` with ``z`` the two-sided normal quantile at which the
+    largest of ``count`` errors exceeds it with probability 1e-3; the ``+ 1``
+    covers an estimated noise level (about 10 % off).  Never below
+    :data:`REPRODUCE_FLOOR`.
     """
-    A = np.asarray(A, float)
-    B = np.asarray(B, float).reshape(A.shape[0], -1)
-    basis = _sym_basis(A.shape[0])
-    M = np.array([(B.T @ S @ A).ravel() for S in basis]).T
-    _, sv, Vt = np.linalg.svd(M)
-    rank = int(np.sum(sv > 1e-10 * max(sv.max(initial=0), 1e-300)))
-    out = []
-    for c in Vt[rank:]:
-        S = sum(ci * Si for ci, Si in zip(c, basis))
-        out.append((S - A.T @ S @ A, -B.T @ S @ B, S))
-    return out
+    from scipy.stats import norm
+
+    z = float(norm.isf(0.5e-3 / max(int(count), 1)))
+    return max(REPRODUCE_FLOOR, (z + 1.0) * float(noise))
 
 
-def _vec(Q, R, P):
-    return np.r_[np.ravel(Q), np.ravel(R), np.ravel(P)]
+def rms_tolerance(noise: float, count: int) -> float:
+    """Largest RMS error of ``count`` samples consistent with noise: ``noise (1 + 3 / sqrt(count)) + floor``.
 
-
-def equivalent_costs(model, costs1, costs2, *, rtol=1e-8):
-    """Whether two cost triples give the same MPC law at every state.
-
-    They do when their condensed QPs are proportional: ``(H2, F2) = c (H1,
-    F1)`` with ``c > 0`` (scale and the gauge of :func:`gauge_basis`).
+    The RMS of ``count`` Gaussian errors has a relative spread of about
+    ``1 / sqrt(2 count)``; ``3 / sqrt(count)`` is four of them, with room for
+    an estimated noise level.
     """
-    mdl = model if isinstance(model, _Model) else model_iv(model)
-    H1, F1 = mdl.HF(*costs1)
-    H2, F2 = mdl.HF(*costs2)
-    v1, v2 = np.r_[H1.ravel(), F1.ravel()], np.r_[H2.ravel(), F2.ravel()]
-    c = float(v1 @ v2 / (v1 @ v1))
-    return bool(c > 0 and np.linalg.norm(v2 - c * v1) <= rtol * np.linalg.norm(v2))
-
-
-def _canonical(mdl, Q, R, P):
-    """Within scale and gauge, the member with the best-conditioned blkdiag(Q, R).
-
-    Minimise α over ``I ⪯ blkdiag(Q', R') ⪯ αI`` (else ``R' ⪰ I``,
-    ``Q' ⪰ 0``), ``P' ⪰ 0``, where ``(Q', R', P') = t (Q, R, P) + gauge``.
-    The result is checked to condense to the same QP up to scale.
-    """
-    import cvxpy as cp
-
-    gb = gauge_basis(mdl.A, mdl.B)
-    if not gb:
-        return Q, R, P
-    n, m = mdl.n, mdl.m
-    t = cp.Variable(nonneg=True)
-    c = cp.Variable(len(gb))
-    alpha = cp.Variable()
-    Qc = t * Q + sum(c[k] * gb[k][0] for k in range(len(gb)))
-    Rc = t * R + sum(c[k] * gb[k][1] for k in range(len(gb)))
-    Pc = t * P + sum(c[k] * gb[k][2] for k in range(len(gb)))
-    Qc, Rc, Pc = (0.5 * (M + M.T) for M in (Qc, Rc, Pc))
-    blk = cp.bmat([[Qc, np.zeros((n, m))], [np.zeros((m, n)), Rc]])
-    I = np.eye(n + m)
-    for cons in ([blk >> I, blk << alpha * I, Pc >> 0],
-                 [Qc >> 0, Rc >> np.eye(m), blk << alpha * I, Pc >> 0]):
-        prob = cp.Problem(cp.Minimize(alpha), cons)
-        try:
-            prob.solve(solver="CLARABEL")
-        except cp.error.SolverError:
-            continue
-        if prob.status not in ("optimal", "optimal_inaccurate") or c.value is None:
-            continue
-        tv, cvv = float(t.value), c.value
-        Qn = tv * Q + sum(cvv[k] * gb[k][0] for k in range(len(gb)))
-        Rn = tv * R + sum(cvv[k] * gb[k][1] for k in range(len(gb)))
-        Pn = tv * P + sum(cvv[k] * gb[k][2] for k in range(len(gb)))
-        Qn, Rn, Pn = (0.5 * (M + M.T) for M in (Qn, Rn, Pn))
-        # never trust the solver: clip tiny negative eigenvalues, re-check the QP
-        Qn, Pn = _clip_psd(Qn), _clip_psd(Pn)
-        if (tv > 0 and np.linalg.eigvalsh(Rn).min() > 0
-                and equivalent_costs(mdl, (Q, R, P), (Qn, Rn, Pn), rtol=1e-9)):
-            return Qn, Rn, Pn
-    return Q, R, P
-
-
-def _clip_psd(M, rtol=1e-10):
-    w, V = np.linalg.eigh(M)
-    if w.min() >= 0:
-        return M
-    if w.min() < -rtol * max(1.0, np.abs(w).max()):
-        return M
-    M = (V * np.maximum(w, 0)) @ V.T
-    return 0.5 * (M + M.T)
-
-
-def _identifiability(mdl, solver, Q, R, P, U, scale):
-    """Singular values of the sensitivity of the first moves to the costs.
-
-    Column k of the Jacobian is the derivative of ``u0 / scale`` with respect
-    to a *relative* change of one cost entry (the entry's direction times the
-    size of its block), and singular values are divided by the square root
-    of the number of rows: ``sv[k]`` is the RMS change of the first moves,
-    as a share of the input range, per 100 % change of the costs along the
-    k-th singular direction.  Returns (sv, right singular vectors, directions).
-    """
-    H, F = mdl.HF(Q, R, P)
-    dirs = _sym_coords(mdl.n, mdl.m)
-    dH, dF = zip(*[mdl.HF(*d) for d in dirs])
-    w = []
-    for dq, dr, dp in dirs:
-        w.append(max(np.abs(Q).max() if dq.any() else 0, np.abs(R).max() if dr.any() else 0,
-                     np.abs(P).max() if dp.any() else 0, 1e-12))
-    J = solver.derivative(H, F, U, list(dH), list(dF)) / scale[None, :, None]
-    J = J.reshape(-1, len(dirs)) * np.array(w)[None, :]
-    if not J.size:
-        return np.zeros(len(dirs)), np.eye(len(dirs)), dirs
-    _, sv, Vt = np.linalg.svd(J, full_matrices=True)
-    sv = np.r_[sv, np.zeros(len(dirs) - sv.size)] / np.sqrt(J.shape[0])
-    return sv, Vt, dirs
-
-
-def _blocks_of(v, n, m):
-    """Share of a direction in the entries of Q, R and P (by squared norm)."""
-    a, b = n * (n + 1) // 2, m * (m + 1) // 2
-    parts = np.array([np.sum(v[:a] ** 2), np.sum(v[a:a + b] ** 2), np.sum(v[a + b:] ** 2)])
-    return parts / max(parts.sum(), 1e-300)
+    return float(noise) * (1.0 + 3.0 / np.sqrt(max(int(count), 1))) + REPRODUCE_FLOOR
 
 
 def _initial_costs(mdl, law):
@@ -940,89 +511,39 @@ def _initial_costs(mdl, law):
     return None, (Q0, R0, P0)
 
 
-class _Stalled(Exception):
-    """The least-squares fit stopped improving (far below the target)."""
-
-
-def _refine(mdl, Xt, Ut, scale, starts, *, max_nfev, target):
-    """Least squares on the re-solved MPC's first moves over (Q, R, P).
-
-    The scale is fixed by ``L_R[0, 0] = 1``; the gauge (flat for the data)
-    is pinned by a penalty on its coordinates, which leaves the data fit
-    untouched.  Returns (theta, parametrisation, evaluations, best error).
-    """
-    from scipy.optimize import least_squares
-
-    m = mdl.m
-    par = _Cholesky(mdl.n, m)
-    solver = _Solver(mdl, Xt)
-    gb = gauge_basis(mdl.A, mdl.B)
-    Gm = np.array([_vec(*g) / np.linalg.norm(_vec(*g)) for g in gb]).reshape(len(gb), -1)
-    best, evaluations = None, 0
-    for start in starts:
-        th0 = par.from_matrices(*start)
-        v0 = _vec(*par.matrices(th0))
-        wpen = 1.0 / max(np.linalg.norm(v0), 1e-300)
-        cache = {}
-
-        def evaluate(th):
-            key = th.tobytes()
-            if key not in cache:
-                Q, R, P = par.matrices(th)
-                H, F = mdl.HF(Q, R, P)
-                Uf = solver.solve(H, F)
-                cache.clear()
-                cache[key] = (H, F, Uf, list(solver.active))
-            return cache[key]
-
-        track = {"best": np.inf, "theta": th0, "since": 0}
-
-        def fun(th):
-            _, _, Uf, _ = evaluate(th)
-            pen = wpen * (Gm @ (_vec(*par.matrices(th)) - v0))
-            r = np.r_[((Uf[:, :m] - Ut) / scale).ravel(), pen]
-            err = float(np.abs(r[: Ut.size]).max(initial=0))
-            if err < 0.5 * track["best"]:
-                track.update(best=err, theta=th.copy(), since=0)
-            else:
-                track["since"] += 1
-                if err < track["best"]:
-                    track.update(best=err, theta=th.copy())
-            # stalled along weakly identified directions, already far below target
-            if track["since"] > 60 and track["best"] <= 1e-4 * target:
-                raise _Stalled
-            return r
-
-        def jac(th):
-            H, F, Uf, act = evaluate(th)
-            solver.active = list(act)
-            ds = par.derivatives(th)
-            dH, dF = zip(*[mdl.HF(*d) for d in ds])
-            J = solver.derivative(H, F, Uf, list(dH), list(dF)) / scale[None, :, None]
-            Jp = np.array([wpen * (Gm @ _vec(*d)) for d in ds]).T.reshape(len(gb), par.size)
-            return np.r_[J.reshape(-1, par.size), Jp]
-
-        try:
-            res = least_squares(fun, th0, jac=jac, method="trf", x_scale="jac",
-                                ftol=1e-10, xtol=1e-15, gtol=1e-15, max_nfev=max_nfev)
-            evaluations += res.nfev
-            x_end = res.x
-            err = float(np.abs(res.fun[: Ut.size]).max(initial=0))
-        except _Stalled:
-            evaluations += track["since"]
-            x_end, err = track["theta"], track["best"]
-        if track["best"] < err:
-            x_end, err = track["theta"], track["best"]
-        if best is None or err < best[1]:
-            best = (x_end, err)
-        if err <= 0.01 * target:
-            break
-    return best[0], par, evaluations, best[1], solver
-
-
-def recover(model, X, U, *, holdout=0.2, seed=0, rtol=1e-7, law=None, max_nfev=200,
-            target=MISMATCH_TARGET, weak_tol=1e-3, check_data=True, X_held=None, U_held=None):
+def recover(model, X: np.ndarray, U: np.ndarray, *, noise: float | None = None, holdout: float = 0.2,
+            seed: int = 0, rtol: float = 1e-7, law: PWALaw | None = None, max_nfev: int = 200,
+            prior_width: float | None = None, check_data: bool = True, X_held: np.ndarray | None = None,
+            U_held: np.ndarray | None = None, noise_source: str | None = None) -> Recovery:
     """Recover (Q, R, P) from first moves ``U`` of an MPC at states ``X``.
+
+    1. **Data.** Exact duplicate rows are dropped; rows of one state never
+       straddle the split.  The noise ``σ`` (standard deviation, relative to
+       ``u_max - u_min``) is ``noise`` or estimated from local affine fits
+       (:func:`lurie_cert.pwa.estimate_noise`); inputs beyond a bound by at
+       most ``6σ`` are clipped (what the plant applies), larger violations
+       refused.  The piece tolerances follow ``σ``
+       (:func:`lurie_cert.pwa.pwa_from_samples`).
+    2. **Start.** Inverse LQR on the interior piece (its ``P`` is
+       DARE(Q, R)).
+    3. **Fit.** Maximum a posteriori over ``(Q, R, P)``: the first moves of
+       the re-solved MPC against the data in units of ``max(σ, NOISE_FLOOR)``,
+       with the prior ``P ≈ DARE(Q, R)`` (``_converse_fit._refine``), by a
+       homotopy in the data: the states nearest the origin (fewest active
+       constraints, closest to the interior law) first, then wider shares,
+       each from the previous solution, and at the full data set from three
+       starts (the homotopy's end, the inverse-LQR member and the latter with
+       ``3 P``): the best is kept.
+    4. **Normalisation.** The best-conditioned member of the scale-and-gauge
+       class, ``trace(R) = m``.
+    5. **Validation.** The MPC is re-solved exactly at the held-out states
+       (or ``X_held``) and at the training states; the data are reproduced
+       when both errors are consistent with the noise: the largest below
+       :func:`max_tolerance`, the RMS below :func:`rms_tolerance`.
+    6. **Identification.** The posterior standard deviations of the cost
+       directions (``_converse_fit._uncertainty``): ``(Q, R)`` is identified
+       when every direction beyond scale and gauge is determined to
+       ``IDENTIFY_TOL`` with ``P`` held within the prior's width of DARE.
 
     Parameters
     ----------
@@ -1030,48 +551,75 @@ def recover(model, X, U, *, holdout=0.2, seed=0, rtol=1e-7, law=None, max_nfev=2
         or an MPCProblem (its costs are ignored)
     X : (s, n) states
     U : (s, m) first moves
+    noise : standard deviation of the noise on ``U``, relative to the input
+        range (``u_max - u_min``, the sample range of an unbounded input);
+        ``None``: estimated from the data; 0: exact data
     holdout : share of the samples kept out of the fit for validation
         (ignored when ``X_held`` and ``U_held`` are given)
     seed : seed of the train / held-out split
-    rtol : relative tolerance of the piece fits
+    rtol : relative tolerance of the piece fits for exact data
     law : a PWALaw already extracted from these samples (else it is fitted)
     max_nfev : evaluations allowed to each least-squares start
-    target : the mismatch below which the law counts as reproduced
-    weak_tol : a cost direction determined only to worse than this relative
-        uncertainty (RMS fit residual / its sensitivity) is "weakly identified"
+    prior_width : width of the prior on ``P`` relative to ``|DARE(Q, R)|``
+        (default ``_converse_fit.PRIOR_WIDTH`` = 1)
     check_data : refuse saturation the model cannot explain (InputError)
+    noise_source : label of the noise in the result (default "given" or
+        "estimated")
 
     Returns
     -------
     Recovery
     """
+    from ._converse_fit import PRIOR_WIDTH, _uncertainty
+    from .pwa import estimate_noise, pwa_with_noise
+
+    prior_width = PRIOR_WIDTH if prior_width is None else float(prior_width)
+    if not (np.isfinite(prior_width) and prior_width > 0):
+        raise InputError(f"prior_width {prior_width}: must be positive and finite")
     mdl = model if isinstance(model, _Model) else model_iv(model)
     X, U = _samples_iv(X, U, mdl)
-    if check_data:
-        check_saturation(U, mdl)
     n, m = mdl.n, mdl.m
+    s_in = X.shape[0]
+    X, U, duplicates, groups = _dedupe(X, U)
+    if X.shape[0] < s_in:
+        _samples_iv(X, U, mdl)  # still enough samples after dropping the duplicates
+    if noise is None:
+        if law is None:
+            law, sigma = pwa_with_noise(X, np.clip(U, mdl.u_min, mdl.u_max), u_min=mdl.u_min,
+                                        u_max=mdl.u_max, rtol=rtol)
+        else:
+            sigma = estimate_noise(X, U, u_min=mdl.u_min, u_max=mdl.u_max)
+        source = noise_source or "estimated"
+    else:
+        sigma = float(noise)
+        if not (np.isfinite(sigma) and sigma >= 0):
+            raise InputError(f"noise {noise}: must be a finite number >= 0 (a share of the input range)")
+        source = noise_source or "given"
+    U, clipped = clip_to_bounds(U, mdl, noise=sigma)
+    if check_data:
+        check_saturation(U, mdl, noise=sigma)
+    noise_eff = max(sigma, NOISE_FLOOR)
     scale = input_scale(U, mdl.u_min, mdl.u_max)
     if X_held is not None:
         tr = np.arange(X.shape[0])
         Xh = np.atleast_2d(np.asarray(X_held, float))
-        Uh = np.asarray(U_held, float).reshape(-1, m)
+        Uh, _ = clip_to_bounds(np.asarray(U_held, float).reshape(-1, m), mdl, noise=sigma)
     else:
-        tr, ho = _split(X.shape[0], holdout, seed)
+        tr, ho = _split(X.shape[0], holdout, seed, groups)
         Xh, Uh = X[ho], U[ho]
     Xt, Ut = X[tr], U[tr]
     if law is None:
-        law = pwa_from_samples(X, U, u_min=mdl.u_min, u_max=mdl.u_max, rtol=rtol)
-    at_bound = ((np.isfinite(mdl.u_max) & (np.abs(Ut - mdl.u_max) <= 1e-9 * scale))
-                | (np.isfinite(mdl.u_min) & (np.abs(Ut - mdl.u_min) <= 1e-9 * scale)))
+        law = pwa_from_samples(X, U, u_min=mdl.u_min, u_max=mdl.u_max, rtol=rtol, noise=sigma)
+    sat_tol = max(1e-9, 4.0 * sigma) * scale
+    at_bound = ((np.isfinite(mdl.u_max) & (np.abs(Ut - mdl.u_max) <= sat_tol))
+                | (np.isfinite(mdl.u_min) & (np.abs(Ut - mdl.u_min) <= sat_tol)))
     informative = bool(np.any(~at_bound))
     interior, start = _initial_costs(mdl, law)
-    initial_mismatch = float("nan")
-    if interior is not None and Xh.shape[0]:
-        initial_mismatch = validate(mdl, *start, Xh, Uh, u_scale=scale)
+    initial_mismatch = validate(mdl, *start, Xh, Uh, u_scale=scale) if interior is not None else float("nan")
     evaluations = 0
     if informative:
-        # continuation: fit the states nearest the origin first (fewer pieces,
-        # closest to the interior law), then widen to all training states
+        # homotopy in the data: the states nearest the origin first (fewer
+        # pieces, closest to the interior law), then wider shares
         order = np.argsort(np.linalg.norm(Xt / np.maximum(np.abs(Xt).max(axis=0), 1e-300), axis=1))
         cur = start
         for frac in (0.25, 0.5, 1.0):
@@ -1079,73 +627,95 @@ def recover(model, X, U, *, holdout=0.2, seed=0, rtol=1e-7, law=None, max_nfev=2
             if frac < 1.0 and not np.any(~at_bound[sel]):
                 continue
             starts = [cur] if frac < 1.0 else [cur, start, (start[0], start[1], 3.0 * start[2])]
-            th, par, ev, _, solver = _refine(mdl, Xt[sel], Ut[sel], scale, starts,
-                                             max_nfev=max_nfev, target=target)
+            th, par, ev, rms_fit, solver = _refine(mdl, Xt[sel], Ut[sel], scale, starts, noise=noise_eff,
+                                                   max_nfev=max_nfev, prior_width=prior_width)
+            evaluations += ev
+            cur = par.matrices(th)
+        # the data may be more precise than the noise estimate (kinks inflate
+        # the local fits of exact data): then the residual is the better
+        # measure, and one more pass weighs the data against the prior by it
+        # The reverse: a residual far above the noise (a fitted network's
+        # systematic error, a law no MPC of this model generates) gets the
+        # data weighed by the residual it leaves, as in classical regression,
+        # so that the prior still bounds P along the directions the data barely
+        # see.  The status still compares the residual with the noise.
+        fit_noise = noise_eff
+        if rms_fit < 0.5 * noise_eff or rms_fit > 2.0 * noise_eff:
+            fit_noise = max(rms_fit, NOISE_FLOOR)
+            th, par, ev, rms_fit, solver = _refine(mdl, Xt, Ut, scale, [cur], noise=fit_noise,
+                                                   max_nfev=max_nfev, prior_width=prior_width)
             evaluations += ev
             cur = par.matrices(th)
         Q, R, P = cur
     else:
         Q, R, P = start
         solver = _Solver(mdl, Xt)
+        fit_noise = noise_eff
     Q, R, P = (0.5 * (M + M.T) for M in (Q, R, P))
     Q, R, P = _canonical(mdl, Q, R, P)
     c = np.trace(R) / m
     Q, R, P = Q / c, R / c, P / c
-    # training fit from the batched solver (each KKT point verified); the
-    # held-out mismatch from a fresh MPCProblem and solve_exact
-    H, F = mdl.HF(Q, R, P)
-    Uf = solver.solve(H, F)
-    mismatch_train = float((np.abs(Uf[:, :m] - Ut) / scale).max(initial=0))
-    mismatch = validate(mdl, Q, R, P, Xh, Uh, u_scale=scale) if Xh.shape[0] else float("nan")
-    sv, Vt, dirs = _identifiability(mdl, solver, Q, R, P, Uf, scale)
-    d = len(dirs)
+    # every reported error from a fresh MPCProblem and solve_exact (KKT-verified)
+    mismatch_train, residual_rms = validate(mdl, Q, R, P, Xt, Ut, u_scale=scale, rms=True)
+    mismatch, mismatch_rms = validate(mdl, Q, R, P, Xh, Uh, u_scale=scale, rms=True)
+    Uf = solver.solve(*mdl.HF(Q, R, P))
+    sv, _, dirs = _identifiability(mdl, solver, Q, R, P, Uf, scale)
     g = len(gauge_basis(mdl.A, mdl.B))
-    top = sv.max(initial=0)
-    zero = sv <= 1e-10 * top if top > 0 else np.ones(d, dtype=bool)
-    rank = int(np.sum(~zero))
-    unident = max(d - 1 - g - rank, 0)
-    # a direction is determined to about (fit residual) / (sensitivity), relative;
-    # the residual floor 1e-12 stands for the rounding of the data
-    floor = max(float(np.sqrt(np.mean(((Uf[:, :m] - Ut) / scale) ** 2))) if Ut.size else 0.0, 1e-12)
-    with np.errstate(divide="ignore"):
-        uncertainty = np.where(zero, np.inf, floor / np.maximum(sv, 1e-300))
-    weak_mask = (~zero) & (uncertainty > weak_tol)
-    weak = int(np.sum(weak_mask))
-    cost_uncertainty = float(uncertainty[~zero].max(initial=0.0))
+    # the posterior spread of the costs, with the noise the residual shows
+    # (the classical estimate) where the data are more precise than assumed
+    unc = _uncertainty(mdl, solver, Q, R, P, Uf, scale, max(min(fit_noise, noise_eff), residual_rms, NOISE_FLOOR),
+                       prior_width=prior_width)
+    qr_std, p_std = unc["qr_std"], unc["p_std"]
+    cost_uncertainty = float(qr_std.max(initial=0.0))
+    terminal_uncertainty = float(p_std.max(initial=0.0))
+    unident = int(np.sum(qr_std > IDENTIFY_TOL))
+    tol_max_h = max_tolerance(noise_eff, Uh.size)
+    tol_rms_h = rms_tolerance(noise_eff, Uh.size)
+    reproduced = bool(mismatch_train <= max_tolerance(noise_eff, Ut.size)
+                      and residual_rms <= rms_tolerance(noise_eff, Ut.size))
+    if Xh.shape[0]:
+        reproduced &= bool(mismatch <= tol_max_h and mismatch_rms <= tol_rms_h)
     kinds = law.kinds()
-    reason, status = None, "identified"
+    noise_text = (f"noise {sigma:.1e} of the input range ({source})" if sigma > NOISE_FLOOR
+                  else f"exact data (noise {sigma:.0e}, {source}; floor {NOISE_FLOOR:.0e})")
+    reason, status = None, "reproduced"
     if not informative:
         reason = ("every sample is saturated: the law is constant on each piece and carries no "
                   "information about Q, R or P (nothing is identifiable)")
         status = "not identifiable"
-        unident = d - 1 - g
-    elif not (mismatch <= target and mismatch_train <= target):
-        reason = (f"no cost found reproduces the law: held-out mismatch {mismatch:.2e}, training "
-                  f"{mismatch_train:.2e} (target {target:.0e}); the law may not come from this MPC model")
+        unident = len(dirs) - 1 - g
+    elif not reproduced:
+        reason = (f"no cost found reproduces the data within the noise: held-out error max {mismatch:.2e}, "
+                  f"RMS {mismatch_rms:.2e}; training max {mismatch_train:.2e}, RMS {residual_rms:.2e}; "
+                  f"{noise_text} allows max {tol_max_h:.1e}, RMS {tol_rms_h:.1e}. The law may not come "
+                  "from an MPC of this model (horizon, bounds), or the noise is larger than assumed"
+                  + ("; a fitted network's error against the MPC it imitates is systematic, not seen by the "
+                     "noise estimate: give it with --noise if it is known" if "fitted" in source else ""))
         status = "not reproduced"
     elif unident > 0:
         only_interior = kinds["affine"] == 0 and kinds["partly saturated"] == 0
         what = ("only the interior piece (and saturated ones) were sampled" if only_interior
-                else "the pieces sampled do not determine every cost entry")
-        reason = (f"{what}: the data determine (Q, R, P) only up to a {unident}-dimensional family "
-                  f"besides scale{' and the ' + str(g) + '-dimensional gauge' if g else ''} (the first moves "
-                  f"depend on {rank} of the {d - 1 - g} remaining cost directions); the costs returned "
-                  "are one member that reproduces the data")
+                else "the pieces sampled do not determine every stage-cost entry")
+        reason = (f"{what}: {unident} direction{'s' if unident > 1 else ''} of (Q, R) besides scale"
+                  f"{' and the ' + str(g) + '-dimensional gauge' if g else ''} are determined only to "
+                  f"±{cost_uncertainty:.1e} (relative, one standard deviation; {noise_text}), even with the "
+                  f"terminal cost held near DARE(Q, R). The costs returned reproduce the data (held-out max "
+                  f"{mismatch:.1e}), and so do other stage costs")
         status = "not identifiable"
-    elif weak:
-        share = sum(_blocks_of(v, n, m) for v in Vt[weak_mask]) / weak
-        names = [nm for nm, s in zip(("Q", "R", "P"), share) if s >= 0.2]
-        reason = (f"{weak} direction{'s' if weak > 1 else ''} of the costs (mostly {' and '.join(names)}) "
-                  f"barely move the first moves at these states: with the fit residual {floor:.1e} they are "
-                  f"determined only to {cost_uncertainty:.0e} (relative; threshold {weak_tol:.0e}). The costs "
-                  f"returned reproduce the law (held-out mismatch {mismatch:.1e}), but so do other costs along "
-                  "those directions; samples where more constraints are active identify more")
-        status = "weakly identified"
+    elif unc["prior_directions"]:
+        k = unc["prior_directions"]
+        reason = (f"the data, reproduced within the noise ({noise_text}; held-out max {mismatch:.1e}, "
+                  f"RMS {mismatch_rms:.1e}), determine Q and R to ±{cost_uncertainty:.1e}; {k} direction"
+                  f"{'s' if k > 1 else ''} of the terminal cost barely move the first moves at these states "
+                  f"and {'are' if k > 1 else 'is'} set by the prior P ≈ DARE(Q, R) (P determined to "
+                  f"±{terminal_uncertainty:.1e}, relative)")
     return Recovery(Q, R, P, float(mismatch), float(mismatch_train),
                     interior.family_dimension if interior is not None else None, int(unident),
                     tuple(law.pieces), reason, law.fitting_residuals(), status, interior,
                     float(initial_mismatch), law, int(Xt.shape[0]), int(Xh.shape[0]), sv, evaluations,
-                    g, weak, mdl, cost_uncertainty)
+                    g, mdl, cost_uncertainty, terminal_uncertainty, int(unc["prior_directions"]),
+                    float(sigma), source, NOISE_FLOOR, float(mismatch_rms), float(residual_rms),
+                    float(tol_max_h), int(duplicates), int(clipped))
 
 
 def recover_from_law(model, law, **kwargs):
@@ -1158,9 +728,17 @@ def recover_from_law(model, law, **kwargs):
 # --------------------------------------------------------------------------
 
 def _network_law(network, m):
-    """(first-move function, PWA-law function, n, default box) of a network object."""
+    """``(first-move function, PWA-law function or None, n, declared box, kind)`` of a network object.
+
+    ``kind`` is "exact" for our networks (their law is the MPC's, to their
+    certified error: activation patterns give its exact pieces) and "fitted"
+    for a feed-forward ReLU network (an approximation of some law: its
+    thousands of activation pieces are not the MPC's, so its outputs are
+    treated as samples, with a noise level, and the PWA law is fitted to
+    them).
+    """
     from .network import ImplicitNetwork, unroll
-    from .pwa import ReLUNetwork, network_fixed_point, pwa_from_network, pwa_from_relu
+    from .pwa import ReLUNetwork, network_fixed_point, pwa_from_network
 
     if isinstance(network, ReLUNetwork):
         if network.outputs < m:
@@ -1169,10 +747,7 @@ def _network_law(network, m):
         def f(X):
             return network(X)[:, :m]
 
-        def pieces(X, u_min, u_max):
-            return pwa_from_relu(network, X, m=m, u_min=u_min, u_max=u_max)
-
-        return f, pieces, network.n, None
+        return f, None, network.n, None, "fitted"
     built = network if (hasattr(network, "net") and not isinstance(network, ImplicitNetwork)) else None
     net = built.net if built is not None else network
     if not isinstance(net, ImplicitNetwork):
@@ -1181,7 +756,8 @@ def _network_law(network, m):
         raise DimensionError(f"the network has {net.m} inputs per stage, the model {m}")
     if built is not None:
         depth, gain = int(built.depth), np.asarray(built.gain)
-        box = (np.asarray(built.region_lo), np.asarray(built.region_hi)) if hasattr(built, "region_lo") else None
+        box = ((np.asarray(built.region_lo, float), np.asarray(built.region_hi, float))
+               if hasattr(built, "region_lo") else None)
 
         def f(X):
             return unroll(net, X, depth=depth, gain=gain).u[:, :m]
@@ -1189,7 +765,7 @@ def _network_law(network, m):
         def pieces(X, u_min, u_max):
             return pwa_from_network(net, X, depth=depth, gain=gain, u_min=u_min, u_max=u_max)
 
-        return f, pieces, net.n, box
+        return f, pieces, net.n, box, "exact"
 
     def f(X):
         return network_fixed_point(net, X)[0][:, :m]
@@ -1197,28 +773,16 @@ def _network_law(network, m):
     def pieces(X, u_min, u_max):
         return pwa_from_network(net, X, u_min=u_min, u_max=u_max)
 
-    return f, pieces, net.n, None
+    return f, pieces, net.n, None, "exact"
 
 
-def _auto_box(f, mdl, rng, *, share=0.5, samples=200):
-    """Smallest box [-r, r]^n (r a power of 2) where about ``share`` of the first moves saturate."""
-    n = mdl.n
-    if not mdl.input_bounded:
-        return -np.ones(n), np.ones(n)
-    r = 1.0
-    while r < 1e6:
-        X = rng.uniform(-r, r, (samples, n))
-        U = f(X)
-        scale = input_scale(U, mdl.u_min, mdl.u_max)
-        sat = np.any((np.abs(U - mdl.u_max) <= 1e-7 * scale) | (np.abs(U - mdl.u_min) <= 1e-7 * scale), axis=1)
-        if sat.mean() >= share:
-            break
-        r *= 2.0
-    return -r * np.ones(n), r * np.ones(n)
-
-
-def recover_from_network(model, network, *, box=None, samples=400, held_out=200, seed=0, **kwargs):
+def recover_from_network(model, network, *, box=None, samples: int = 400, held_out: int = 200, seed: int = 0,
+                         noise: float | None = None, **kwargs) -> Recovery:
     """Recover costs from a network's law of the first move.
+
+    The network's outputs are clipped to the input bounds (what the plant
+    applies: a fitted network's 10.0000013 for ``u_max = 10`` is 10).
+    States are drawn uniformly from ``box``, which is never grown.
 
     Parameters
     ----------
@@ -1227,25 +791,41 @@ def recover_from_network(model, network, *, box=None, samples=400, held_out=200,
         the exact fixed point), a built network (an object with ``.net``,
         ``.gain``, ``.depth``, as :func:`lurie_cert.netfile.load_network`
         returns: the unrolled law at that depth) or a
-        :class:`~lurie_cert.pwa.ReLUNetwork`
-    box : (lo, hi) state box to sample; default: the network file's region,
-        else the smallest box [-r, r]^n (r a power of 2) in which about half
-        the first moves saturate
+        :class:`~lurie_cert.pwa.ReLUNetwork` (a fitted approximation, read as
+        samples)
+    box : (lo, hi) state box to sample; default: the network file's
+        declared region (``region_lo``, ``region_hi``); a network without one
+        needs ``box`` (InputError otherwise)
     samples, held_out : training and fresh validation states
+    noise : as in :func:`recover`; default 0 for our networks (exact up to
+        their certified error) and estimated from the outputs for a fitted
+        ReLU network
     """
     mdl = model if isinstance(model, _Model) else model_iv(model)
-    f, pieces, n_net, default_box = _network_law(network, mdl.m)
+    f, pieces, n_net, declared, kind = _network_law(network, mdl.m)
     if n_net != mdl.n:
         raise DimensionError(f"the network takes {n_net} states, the model has {mdl.n}")
-    rng = np.random.default_rng(seed)
     if box is None:
-        box = default_box if default_box is not None else _auto_box(f, mdl, rng)
+        if declared is None:
+            raise InputError("the network declares no state region: give the box to sample "
+                             "(--state-box lo:hi,...), for example the region it was trained on")
+        box = declared
     lo, hi = (np.asarray(b, float).reshape(mdl.n) for b in box)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(hi > lo)):
+        raise InputError(f"the state box must be finite with lo < hi, found lo = {lo.tolist()}, hi = {hi.tolist()}")
+    rng = np.random.default_rng(seed)
     X = rng.uniform(lo, hi, (int(samples), mdl.n))
     Xh = rng.uniform(lo, hi, (int(held_out), mdl.n))
-    law = pieces(X, mdl.u_min, mdl.u_max)
-    U, Uh = law.U, f(Xh)
-    return recover(mdl, X, U, law=law, X_held=Xh, U_held=Uh, check_data=False, **kwargs)
+    Uh = np.clip(f(Xh), mdl.u_min, mdl.u_max)
+    if kind == "exact":
+        law = pieces(X, mdl.u_min, mdl.u_max)
+        U = np.clip(law.U, mdl.u_min, mdl.u_max)
+        return recover(mdl, X, U, law=law, X_held=Xh, U_held=Uh, check_data=False,
+                       noise=0.0 if noise is None else noise,
+                       noise_source="network (exact)" if noise is None else None, **kwargs)
+    U = np.clip(f(X), mdl.u_min, mdl.u_max)
+    return recover(mdl, X, U, X_held=Xh, U_held=Uh, check_data=False, noise=noise,
+                   noise_source="estimated (fitted network)" if noise is None else None, **kwargs)
 
 
 def piece_map(recovery, X, *, rtol=1e-6):

@@ -21,15 +21,31 @@ def seed():
 
 
 @pytest.fixture(scope="module")
-def built(seed):
-    b, syn, bound = build_network(seed, tol=1e-6, box_lo=BOX[0], box_hi=BOX[1], check_samples=200)
-    return b
+def result(seed):
+    return build_network(seed, tol=1e-6, box_lo=BOX[0], box_hi=BOX[1], check_samples=200)
 
 
-def test_seed_build_depth_and_rate(built):
-    assert built.depth <= 52  # issue 3 reference: at most 52 certified layers
-    assert built.rate <= 0.6622 + 1e-3
-    assert built.error_bound <= 1e-6
+@pytest.fixture(scope="module")
+def built(result):
+    return result.built
+
+
+def _worst(row):
+    return row["depth"] * row["layer_cost"]
+
+
+def test_seed_build_depth_and_rate(result, built):
+    cands = [r for r in result.candidates if r.get("certified")]
+    fastest = min(cands, key=lambda r: r["rate"])
+    # issue 3: the synthesised gain with the auto scaling certifies 0.4882, 29 layers (reference: 52)
+    assert fastest["rate"] <= 0.4883 and fastest["depth"] <= 52
+    assert built.error_bound <= 1e-6 and built.depth == result.chosen["depth"]
+    # the chosen network's certified worst case (depth x layer cost) is within twice the smallest,
+    # and among those candidates its measured work is the least
+    smallest = min(_worst(r) for r in cands)
+    assert _worst(result.chosen) <= 2 * smallest
+    assert all(result.chosen["work"] <= r["work"] for r in cands
+               if _worst(r) <= 2 * smallest and r["uncertified"] == 0 and r["unsound"] == 0)
 
 
 def test_built_network_meets_tolerance_on_sampled_states(seed, built):
@@ -75,10 +91,10 @@ def test_tampered_weight_is_refused(tmp_path, built):
     path = tmp_path / "net.npz"
     save_network(path, built)
     with np.load(path) as z:
-        D = z["D"].copy()
-    D[0, 1] += 1e-3
+        K = z["K"].copy()
+    K[0, 1] += 1e-3
     bad = tmp_path / "bad.npz"
-    _rewrite(path, bad, D=D)
+    _rewrite(path, bad, K=K)
     with pytest.raises(InputError, match="checksum"):
         load_network(bad)
 
@@ -109,11 +125,7 @@ def test_corrupt_and_pickled_network_files_are_refused(tmp_path):
         load_network(pick)
 
 
-def test_build_refuses_state_constraints_and_writes_nothing(tmp_path):
-    from lurie_cert.cli import main
-
-    prob = tmp_path / "sc.toml"
-    prob.write_text("""
+STATE_CONSTRAINED = """
 [system]
 A = [[1.1, 0.2], [0.0, 0.95]]
 B = [[0.0], [0.1]]
@@ -127,11 +139,38 @@ u_min = [-1.0]
 u_max = [1.0]
 x_min = [-5.0, -5.0]
 x_max = [5.0, 5.0]
-""")
+"""
+
+
+def test_state_constraints_build_a_measured_network_certified_at_run_time(tmp_path, capsys):
+    """Issue 8: no slope-class certificate exists (more units than variables), so build writes a
+    network whose depth is a measured cap and whose every evaluation is certified at run time."""
+    from lurie_cert.cli import main
+
+    prob = tmp_path / "sc.toml"
+    prob.write_text(STATE_CONSTRAINED)
     out = tmp_path / "net.npz"
-    rc = main(["build", str(prob), "--tol", "1e-6", "--state-box", "-1:1,-1:1", "--out", str(out), "--json"])
-    assert rc == 1
-    assert not out.exists()
+    rc = main(["build", str(prob), "--tol", "1e-6", "--state-box", "-1:1,-1:1", "--out", str(out),
+               "--json", "--samples", "300"])
+    data = json.loads(capsys.readouterr().out)
+    assert rc == 0 and data["status"] == "measured" and data["claim"] == "measured"
+    assert data["certified"] is False and data["rate"] is None and data["error_bound"] is None
+    assert "measured" in data["depth_is"] and "no convergence certificate can exist" in data["reason"]
+    assert data["check"]["unsound"] == 0
+    built = load_network(out)
+    assert built.claim == "measured"
+    problem = load_problem(prob)
+    X = np.random.default_rng(3).uniform(-1, 1, size=(400, 2))
+    exact = np.asarray(solve_exact(problem, X).u)[:, :1]
+    U, rep = built.evaluate(X)
+    err = np.abs(U - exact)[:, 0]
+    assert np.all(err <= rep.bound)  # every reported bound holds, certified or not
+    assert np.mean(rep.bound <= 1e-6) >= 0.99
+    np.save(tmp_path / "x.npy", X)
+    rc = main(["evaluate", str(out), "--states", str(tmp_path / "x.npy"), "--fallback", "exact", "--json"])
+    res = json.loads(capsys.readouterr().out)
+    assert rc == 0 and res["uncertified"] == 0
+    assert np.abs(np.array(res["u"]) - exact).max() <= 1e-9 * max(1.0, np.abs(exact).max())
 
 
 def test_build_cli_json_keys(tmp_path, capsys):
@@ -144,7 +183,12 @@ def test_build_cli_json_keys(tmp_path, capsys):
     data = json.loads(capsys.readouterr().out)
     for key in ("certified", "depth", "rate", "error_bound", "reason"):
         assert key in data
-    assert data["certified"] is True and data["reason"] is None and data["depth"] <= 52
+    assert data["certified"] is True and data["reason"] is None and data["status"] == "certified"
+    assert data["scaling"] == "jacobi" and len(data["scale"]) == 10
+    k_star = [c for c in data["candidates"] if c["gain"].startswith("K*")]
+    assert k_star and k_star[0]["depth"] <= 52  # issue 3: K* with Jacobi scaling, 50 layers
+    smallest = min(c["depth"] * c["layer_cost"] for c in data["candidates"] if c.get("certified"))
+    assert data["depth"] * data["chosen"]["layer_cost"] <= 2 * smallest
     assert zipfile.is_zipfile(out)
 
 

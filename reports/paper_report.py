@@ -31,11 +31,11 @@ from pathlib import Path
 import numpy as np
 import scipy.linalg
 
-from ..errors import InputError, LurieCertError
-from ..exact import solve_exact
-from ..mpc import QP, MPCProblem, as_qp, condense
-from ..network import as_gain, implicit_network, unroll
-from ..simulate import simulate_mpc, simulate_network
+from lurie_cert.errors import InputError, LurieCertError
+from lurie_cert.exact import fixed_point, solve_exact
+from lurie_cert.mpc import QP, MPCProblem, as_qp, condense
+from lurie_cert.network import as_gain, implicit_network, unroll
+from lurie_cert.simulate import simulate_mpc, simulate_network
 
 __all__ = [
     "A_PAPER",
@@ -568,12 +568,12 @@ def _figure_depth(path, depth_rows, state_names, cap):
 def _certificate_modules():
     """Return (LurieSystem, certify_rate, synthesize_gain or None), or None if unavailable."""
     try:
-        from ..certify import certify_rate
-        from ..lurie import LurieSystem
+        from lurie_cert.certify import certify_rate
+        from lurie_cert.lurie import LurieSystem
     except ImportError:
         return None
     try:
-        from ..synthesize import synthesize_gain
+        from lurie_cert.synthesize import synthesize_gain
     except ImportError:
         synthesize_gain = None
     return LurieSystem, certify_rate, synthesize_gain
@@ -581,7 +581,7 @@ def _certificate_modules():
 
 def _certify(mods, K, D):
     """Circle certificate of the error dynamics; a dict with what was obtained."""
-    from ..errors import NotCertifiable
+    from lurie_cert.errors import NotCertifiable
 
     LurieSystem, certify_rate, _ = mods
     try:
@@ -599,7 +599,7 @@ def _certify(mods, K, D):
 
 
 def _synthesize(mods, D):
-    from ..errors import NotCertifiable
+    from lurie_cert.errors import NotCertifiable
 
     synthesize_gain = mods[2]
     if synthesize_gain is None:
@@ -641,7 +641,7 @@ def _certified_depth_section(problem, *, synthesis=None, measured=None):
         worst sampled depth, for comparison.
     """
     try:
-        from ..bounds import apriori_depth, box_vertices
+        from lurie_cert.bounds import apriori_depth, box_vertices
     except ImportError:
         return ""
     mods = _certificate_modules()
@@ -681,12 +681,13 @@ def _certified_depth_section(problem, *, synthesis=None, measured=None):
 
 
 def _build_section(problem, summary, *, quick=False):
-    """Markdown for ``lurie-cert build`` on the seed, with certified early exit measured."""
-    from ..build import build_network
+    """Markdown for ``lurie-cert build`` on the seed, with early exit and the polish measured."""
+    from lurie_cert.build import build_network
 
     lo, hi = np.full(2, -BOX), np.full(2, BOX)
-    built, syn, bound = build_network(problem, tol=TOL, box_lo=lo, box_hi=hi,
-                                      check_samples=200 if quick else 2000)
+    res = build_network(problem, tol=TOL, box_lo=lo, box_hi=hi, check_samples=200 if quick else 2000)
+    built, chosen = res.built, res.chosen
+    fastest = min((r for r in res.candidates if r.get("certified")), key=lambda r: r["rate"])
     rng = np.random.default_rng(2024)
     X = rng.uniform(lo, hi, size=(2000 if quick else 20000, 2))
     exact = np.asarray(solve_exact(problem, X).u)[:, :1]
@@ -695,31 +696,39 @@ def _build_section(problem, summary, *, quick=False):
     U_full, _ = built.evaluate(X, early_exit=False)
     err_full = np.abs(U_full - exact)[:, 0]
     summary["build"] = {
-        "depth": built.depth, "rate": built.rate, "lower_bound": syn.lower_bound,
-        "scaling": built.net.scaling, "error_bound": built.error_bound,
-        "early_exit_layers_mean": float(rep.layers.mean()), "early_exit_layers_max": int(rep.layers.max()),
+        "depth": built.depth, "rate": built.rate, "lower_bound": chosen["lower_bound"],
+        "scaling": built.net.scaling, "gain": chosen["gain"], "error_bound": built.error_bound,
+        "fastest_rate": fastest["rate"], "fastest_depth": fastest["depth"],
+        "layers_mean": float(rep.layers.mean()), "layers_max": int(rep.layers.max()),
+        "polished": float(rep.polished.mean()),
         "max_error_early_exit": float(err.max()), "max_error_full_depth": float(err_full.max()),
         "samples": int(X.shape[0]),
     }
     rows = [
-        ("gain rate (circle, synthesised full K)", _g(built.rate, 4)),
-        ("vertex lower bound", _g(syn.lower_bound, 4)),
-        ("row scaling chosen by 'auto'", built.net.scaling),
-        ("certified depth over [-200, 200]^2 (first move, tol 1e-6)", _g(built.depth)),
+        ("row scaling and gain chosen by build (least measured work)", f"{built.net.scaling}, K = {chosen['gain']}"),
+        ("its circle rate / vertex lower bound", f"{_g(built.rate, 4)} / {_g(chosen['lower_bound'], 4)}"),
+        ("its certified depth over [-200, 200]^2 (first move, tol 1e-6)", _g(built.depth)),
         ("a priori error bound at that depth", _g(built.error_bound)),
-        (f"early exit on {X.shape[0]} random states: mean / max layers", f"{rep.layers.mean():.1f} / {rep.layers.max()}"),
-        ("max |u0 - u0*| with early exit (measured)", _g(err.max())),
-        ("max |u0 - u0*| at full depth (measured)", _g(err_full.max())),
+        ("fastest certified candidate (rate, depth)", f"{fastest['scaling']}, K = {fastest['gain']}: "
+                                                      f"{_g(fastest['rate'], 4)}, {fastest['depth']} layers"),
+        (f"on {X.shape[0]} random states (measured): mean / max layers",
+         f"{rep.layers.mean():.2f} / {rep.layers.max()}"),
+        ("states certified exact by the verified polish (measured)", f"{100 * rep.polished.mean():.1f}%"),
+        ("max |u0 - u0*| with early exit and polish (measured)", _g(err.max())),
+        ("max |u0 - u0*| at full depth, no polish (measured)", _g(err_full.max())),
         ("states whose error exceeds their own certified bound", str(int(np.sum(err > rep.bound)))),
     ]
     return "\n".join([
         "## The certified network (`lurie-cert build`)\n",
         "`lurie-cert build examples/paper.toml --tol 1e-6 --state-box -200:200,-200:200 --out NET.npz` "
-        "synthesises the full gain for each candidate scaling (Jacobi and minimum condition number) and "
-        "keeps the faster certified rate, bounds the depth a priori over the box, and checks the result "
-        "against the exact MPC on sampled states before writing the file. `evaluate` on the file stops "
-        "each state once its a posteriori bound ρ/(1-ρ)·c·||w_J - w_{J-1}||_P is below the tolerance, "
-        "never past the certified depth.\n",
+        "tries each candidate row scaling (Jacobi, minimum condition number centred arithmetically or "
+        "geometrically) with each closed-form gain (0, the optimal scalar gain, the optimal full gain), "
+        "certifies each in numpy, bounds its depth a priori over the box, measures the work it needs on "
+        "sampled states with the verified polish (active set read off the units, equality-constrained "
+        "QP solved, accepted only with its duality-gap certificate), keeps the cheapest, and checks it "
+        "against the exact MPC before writing the file. `evaluate` on the file stops each state at the "
+        "first certified polish or once its a posteriori bound ρ/(1-ρ)·c·||w_J - w_{J-1}||_P is below "
+        "the tolerance, never past the certified depth.\n",
         _table(("quantity", "value"), rows) + "\n",
     ])
 
@@ -741,7 +750,7 @@ def _grid(side):
 
 def _closed_loop_qp(qp, x0, steps):
     """Exact MPC of an arbitrary QP applied to the paper's plant."""
-    from ..simulate import ClosedLoop
+    from lurie_cert.simulate import ClosedLoop
 
     x = np.asarray(x0, dtype=float)
     xs, us = [x], []
@@ -809,7 +818,7 @@ def run_report(out_dir, *, quick=False):
         v = np.zeros(paper_net.n_units)
         v[pos[a]] = v[pos[b]] = 1.0
         pair_check = max(pair_check, float(np.abs(paper_net.D @ v - v).max()))
-    from .. import network as _network
+    from lurie_cert import network as _network
 
     obstruction = getattr(_network, "obstruction", None)  # the core's own wording, when available
     obs = obstruction(paper_net) if obstruction is not None else None
@@ -828,8 +837,8 @@ def run_report(out_dir, *, quick=False):
                                        V0=np.ones(paper_net.n_units))
     merged_traces = _scalar_gain_traces(jac, X0, u0_star, GAINS, depth=fig1_merged_depth,
                                         V0=np.ones(jac.n_units))
-    v_star_paper = paper_net.fixed_point(X0[None, :])[0][0]
-    v_star_jac = jac.fixed_point(X0[None, :])[0][0]
+    v_star_paper = fixed_point(paper_net, X0[None, :])[0][0]
+    v_star_jac = fixed_point(jac, X0[None, :])[0][0]
     fig1 = {}
     for name, traces, net, vs in (("paper", paper_traces, paper_net, v_star_paper),
                                   ("merged_jacobi", merged_traces, jac, v_star_jac)):
@@ -874,7 +883,7 @@ def run_report(out_dir, *, quick=False):
     u_err_own = np.abs(cl_net.u[:, 0] - u_own)
     # the exact implicit network (lem:imp_NN) along the MPC closed loop
     Xcl = cl_mpc.x[:-1]
-    Vcl, ucl, _ = paper_net.fixed_point(Xcl)
+    Vcl, ucl, _ = fixed_point(paper_net, Xcl)
     lo, hi = paper_net.thresholds(Xcl)
     u_implicit = paper_net.output(Xcl, paper_net.activation(Vcl, lo, hi))
     exact_net_err = float(np.abs(u_implicit - ucl).max())
@@ -992,7 +1001,7 @@ def run_report(out_dir, *, quick=False):
                       "merged Jacobi\nsynth. K", jac, synth["gain"], 20_000))
     # the optimal gain K* = I - 2(2I - D)^-1 on the geometrically centred
     # minimum-condition scaling (lurie_cert.spectral): what `build` uses
-    from ..spectral import optimal_gain
+    from lurie_cert.spectral import optimal_gain
 
     net_geo = implicit_network(problem, formulation="merged", scaling="auto", centring="geometric")
     specs.append(("merged_auto_optimal", "merged, auto scaling (geometric centring), optimal K*",
@@ -1072,10 +1081,12 @@ def run_report(out_dir, *, quick=False):
     summary["text"] = _text_summary(ctx, md_path)
     b = summary.get("build")
     if b:
-        summary["text"] += (f"\n  certified network (build, tol 1e-6 over [-200, 200]^2): rate {b['rate']:.4f} "
-                            f"(lower bound {b['lower_bound']:.4f}), depth {b['depth']}; early exit "
-                            f"{b['early_exit_layers_mean']:.1f} layers on average, max error "
-                            f"{b['max_error_early_exit']:.2g} on {b['samples']} states")
+        summary["text"] += (f"\n  certified network (build, tol 1e-6 over [-200, 200]^2): {b['scaling']} "
+                            f"scaling, K = {b['gain']}, rate {b['rate']:.4f} (lower bound "
+                            f"{b['lower_bound']:.4f}), certified depth {b['depth']}; measured on "
+                            f"{b['samples']} states: {b['layers_mean']:.2f} layers on average, "
+                            f"{100 * b['polished']:.1f}% polished exactly, max error "
+                            f"{b['max_error_early_exit']:.2g}")
     return summary
 
 

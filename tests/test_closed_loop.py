@@ -262,7 +262,10 @@ def test_cli_afti16_is_regional_or_refused(tmp_path, capsys):
     (["--layers-per-step", "1", "--x-radius", "3"], "only applies with --min-layers"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(capsys, argv, needle):
-    code, out, err = _cli(capsys, "closed-loop", str(PAPER_TOML), *argv, "--json")
+    code, out, err = _cli(capsys, "closed-loop", str(PAPER_TOML), *argv)
     assert code == 2
     assert out == ""
     assert needle in err and err.count("\n") == 1
+    code, out, err = _cli(capsys, "closed-loop", str(PAPER_TOML), *argv, "--json")
+    data = json.loads(out)  # exactly one JSON object
+    assert code == 2 and data["status"] == "bad_input" and needle in data["reason"]

@@ -3,7 +3,7 @@
 from ..errors import InputError
 from ..io import load_problem
 from . import Outcome
-from ._common import add_json, parse_gain, progress_printer
+from ._common import add_json, gain_option, gain_value, progress_printer
 
 
 def register(sub):
@@ -22,14 +22,16 @@ def register(sub):
                        help="carry the last iterate into the next sample (default)")
     start.add_argument("--cold-start", dest="warm_start", action="store_false",
                        help="start the network from zero at every sample")
-    p.add_argument("--gain", help="unrolling gain K: a number (K = number*I) or a .npy/.csv matrix (default 0)")
+    p.add_argument("--gain", help="unrolling gain K: a number (K = number*I), a gain file K.npz from "
+                                  "'synthesize --out' (its own scaling is used) or a bare .npy/.csv matrix "
+                                  "(default 0)")
     p.add_argument("--min-layers", action="store_true",
                    help="search the fewest layers per sample that certify (doubling, then bisection)")
     p.add_argument("--x-radius", type=float, metavar="R",
                    help="with --min-layers: a regional certificate counts only if it holds from every "
                         "plant state with ||x0|| <= R")
-    p.add_argument("--scaling", choices=("none", "jacobi", "auto"), default="jacobi",
-                   help="row scaling of the units (default jacobi)")
+    p.add_argument("--scaling", choices=("none", "jacobi", "auto"), default=None,
+                   help="row scaling of the units (default jacobi; a gain file's own scaling wins)")
     p.add_argument("--multiplier", choices=("repeated", "circle", "zames-falb"), default="repeated",
                    help="repeated (default): pairwise slope constraints between channels that apply the "
                         "same function, never worse than circle; circle / zames-falb: certify_rate on the "
@@ -60,7 +62,8 @@ def _options(args):
 
 def run(args):
     from ..closed_loop import certify_closed_loop, min_layers
-    from ..mpc import MPCProblem
+    from ..gainfile import GainFile
+    from ..mpc import MPCProblem, as_qp
     from ..network import implicit_network
 
     _options(args)
@@ -68,11 +71,19 @@ def run(args):
     if not isinstance(problem, MPCProblem):
         raise InputError(f"{args.problem}: the closed loop needs the plant (A, B): give an MPC problem, "
                          "not a raw [qp]")
-    gain = 0.0
-    if args.gain is not None:
-        p = implicit_network(problem, formulation="merged", scaling="none").n_units
-        gain = parse_gain(args.gain, p)
-    options = dict(gain=gain, scaling=args.scaling, multiplier=args.multiplier, saturate=args.saturate,
+    gain, scaling = gain_option(args.gain), args.scaling or "jacobi"
+    if isinstance(gain, GainFile):
+        if gain.formulation != "merged":
+            raise InputError(f"--gain {args.gain}: the gain was made for the {gain.formulation} formulation; "
+                             "the closed loop uses the merged network")
+        gain.check_problem(as_qp(problem), implicit_network(problem, scaling="none").n_units)
+        if args.scaling is not None:
+            raise InputError(f"--gain {args.gain} is a gain file and carries its own scaling; drop --scaling")
+        gain, scaling = gain.K, gain.scale
+    else:
+        gain = gain_value(gain)
+        gain = 0.0 if gain is None else gain
+    options = dict(gain=gain, scaling=scaling, multiplier=args.multiplier, saturate=args.saturate,
                    regional_rate=args.regional_rate, solver=args.solver)
     progress = progress_printer()
     if args.min_layers:

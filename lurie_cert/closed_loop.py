@@ -348,6 +348,38 @@ class ClosedLoop:
         return LoopTrajectory(np.array(xs), np.array(us).reshape(-1, m), np.array(unets).reshape(-1, m),
                               np.array(xis))
 
+    def simulate_many(self, X0, steps, *, record=False):
+        """Run the loop from many plant states at once (network started at zero).
+
+        The same code path as :meth:`simulate` (``unroll``, clip, plant),
+        batched over the rows of ``X0``.  Returns the final states ``(batch, n)``,
+        or every state ``(steps+1, batch, n)`` with ``record=True``.  Not for
+        the exact loop.
+        """
+        if self.exact:
+            raise InputError("simulate_many(): use lurie_cert.simulate.simulate_mpc for the exact loop")
+        A, B = np.asarray(self.problem.A), np.asarray(self.problem.B)
+        m = B.shape[1]
+        umin, umax = np.asarray(self.problem.u_min), np.asarray(self.problem.u_max)
+        X = np.array(np.atleast_2d(X0), dtype=float)
+        if X.shape[1] != self.n_plant:
+            raise DimensionError(f"states must have {self.n_plant} columns, found {X.shape[1]}")
+        V = None
+        out_x = [X.copy()] if record else None
+        with np.errstate(over="ignore", invalid="ignore"):
+            for _ in range(int(steps)):
+                out = unroll(self.net, X, depth=self.layers_per_step, gain=self.gain, V0=V)
+                u = out.u[:, :m]
+                if self.saturate:
+                    u = np.clip(u, umin, umax)
+                if self.warm_start:
+                    V = out.V
+                X = X @ A.T + u @ B.T
+                X[~np.isfinite(X)] = np.inf
+                if record:
+                    out_x.append(X.copy())
+        return np.array(out_x) if record else X
+
     def _simulate_exact(self, x0, steps):
         from .simulate import simulate_mpc
 
@@ -634,7 +666,9 @@ class _LoopSDP:
         else:
             L = Tinv @ (np.eye(nx) if L is None else L)
             self.t = cp.Variable(name="t")
-            self.eps = 1e-7
+            # strictness in the channel-normalised units, so that the numpy check's
+            # relative margin (1e-8) is met at the point returned
+            self.eps = 1e-6
             cons += [M >> self.eps * np.eye(dim), self.P >> self.eps * np.eye(nx),
                      L.T @ self.P @ L << self.t * np.eye(L.shape[1])]
             for c in range(nch):  # ellipsoid {ξ'Pξ <= 1} inside |θ C_c ξ| <= d_c (checked exactly later)
@@ -1124,8 +1158,9 @@ def certify_closed_loop(problem, *, layers_per_step, warm_start=True, gain=0.0, 
     rate, P, margins, region, mult_label, const, point = best
     sim = None
     if simulate:
-        starts = _simulation_starts(loop, P, region, seed=seed)
-        sim = _simulated_rate(loop, P, starts, 120 if region is not None else 60, const)
+        # the exact loop solves one QP per sample: fewer, shorter trajectories
+        starts = _simulation_starts(loop, P, region, seed=seed, count=6 if loop.exact else 24)
+        sim = _simulated_rate(loop, P, starts, 40 if loop.exact else 120 if region is not None else 60, const)
         if sim > rate * (1 + 1e-9) + 1e-12:
             # A simulated trajectory slower than a verified rate would be a bug in the
             # lifting or the check: never report such a certificate.
@@ -1228,11 +1263,14 @@ def _global(loop, multiplier, lower, rate_tol, margin, solver_name, stats, say):
 def _regional(loop, multiplier, rate, margin, solver_name, stats, say):
     """Largest verified invariant ellipsoid at ``rate`` over θ in a grid (module docstring)."""
     L, M, d = _initial_map(loop)
+    rho_origin = _spectral_radius(loop.A)
     best = None
     for theta in _THETAS:
         sdp = _LoopSDP(loop, repeated=multiplier == "repeated", theta=theta, objective="region", L=L,
                        solver=solver_name)
-        status, secs = sdp.solve(rate)
+        # Solve a little below the rate asked and verify at the rate asked: the
+        # point then has margin in the state directions too.
+        status, secs = sdp.solve(rate - 0.1 * (rate - rho_origin))
         stats["n_solves"] += 1
         stats["solve_time"] += secs
         if status not in ("optimal", "optimal_inaccurate"):

@@ -245,7 +245,8 @@ def test_cli_seed_json(capsys):
 
 def test_cli_afti16_is_regional_or_refused(tmp_path, capsys):
     path = write_toml(tmp_path / "afti16.toml", problem_tables(afti16()))
-    code, out, err = _cli(capsys, "closed-loop", str(path), "--layers-per-step", "1", "--cold-start", "--json")
+    code, out, err = _cli(capsys, "closed-loop", str(path), "--layers-per-step", "1", "--cold-start",
+                          "--multiplier", "circle", "--json")
     data = json.loads(out)
     assert code in (0, 1)
     assert not (data["certified"] and data["region"] is None)

@@ -810,9 +810,14 @@ class ClosedLoopCertificate:
         ``V(ξ_{k+1}) <= rate² V(ξ_k)`` with ``V(ξ) = ξ' P ξ`` (inside the
         region when regional).
     lower_bound : float
-        Largest of the vertex lower bound (linear gains in the class) and,
-        with bounded inputs, ``ρ(A)`` (every global rate is at least that).
-        Not a bound on a regional rate.
+        A lower bound on the rate reported.  Global (or not certified): the
+        largest of the vertex lower bound (linear gains in the class) and,
+        with all inputs bounded, ``ρ(A)`` (far from the origin the input is
+        saturated, so every global rate is at least that).  Regional: the
+        loop's spectral radius at the origin (no constraint active there,
+        and the region contains a neighbourhood of it).
+    vertex_lower_bound : float
+        The vertex lower bound of the lifted slope class.
     layers_per_step : int or None
     warm_start : bool
     region : dict or None
@@ -849,6 +854,7 @@ class ClosedLoopCertificate:
     loop: ClosedLoop | None = field(default=None, repr=False, compare=False)
     bound_constant: float = 1.0
     point: dict | None = field(default=None, repr=False, compare=False)
+    vertex_lower_bound: float | None = None
 
     def __post_init__(self):
         if self.lyapunov is not None:
@@ -890,6 +896,7 @@ class ClosedLoopCertificate:
                              f"lower bound {self.lower_bound:.6g}")
             else:
                 lines.append("  " + self.region["description"])
+                lines.append(f"  lower bound {self.lower_bound:.6g} (the loop's rate at the origin)")
             lines.append(f"  margins: LMI {self.margins.get('lmi', float('nan')):.2e}, "
                          f"P {self.margins.get('lyapunov', float('nan')):.2e}")
         else:
@@ -910,6 +917,7 @@ class ClosedLoopCertificate:
             "warm_start": bool(self.warm_start),
             "region": self.region,
             "lower_bound": self.lower_bound,
+            "vertex_lower_bound": self.vertex_lower_bound,
             "reason": self.reason,
             "multiplier": self.multiplier,
             "lyapunov": self.lyapunov,
@@ -1107,14 +1115,9 @@ def certify_closed_loop(problem, *, layers_per_step, warm_start=True, gain=0.0, 
         if progress is not None:
             progress(msg)
 
-    # ---- lower bounds: linear gains in the class; with all inputs bounded, ρ(A)
-    from .certify import vertex_lower_bound
-
+    # ---- lower bounds: linear gains in the class certified; with all inputs bounded, ρ(A)
     rho_origin = _spectral_radius(loop.A)  # every channel in its dead zone: the loop at the origin
-    try:
-        lb_vertex = rho_origin if loop.exact else vertex_lower_bound(loop.lurie())
-    except InputError:  # the exact loop's implicit channel may not pass LurieSystem's test
-        lb_vertex = rho_origin
+    lb_vertex = _class_lower_bound(loop, multiplier)
     bounded_all = loop.saturate and loop.bounded_inputs.size == loop.problem.m
     lower = max(lb_vertex, rho_a if bounded_all else 0.0)
 
@@ -1126,12 +1129,13 @@ def certify_closed_loop(problem, *, layers_per_step, warm_start=True, gain=0.0, 
                          f"origin the saturated input cannot stabilise it; only regional stability "
                          f"can hold")
     elif lb_vertex >= 1.0:
-        global_reason = (f"no global certificate over the slope class can exist: a linear gain in the "
-                         f"class gives the lifted loop spectral radius {lb_vertex:.6g} >= 1")
+        global_reason = (f"no global certificate with the {multiplier} multiplier can exist: a linear "
+                         f"gain in its class gives the lifted loop spectral radius {lb_vertex:.6g} >= 1")
 
     def refuse(reason):
         return ClosedLoopCertificate(False, None, lower, loop.layers_per_step, loop.warm_start, None,
-                                     reason, multiplier, None, {}, stats, None, rho_a, tuple(notes), loop)
+                                     reason, multiplier, None, {}, stats, None, rho_a, tuple(notes), loop,
+                                     vertex_lower_bound=lb_vertex)
 
     best = None  # (rate, P, margins, region, multiplier label, bound constant)
     if global_reason is None:
@@ -1169,9 +1173,39 @@ def certify_closed_loop(problem, *, layers_per_step, warm_start=True, gain=0.0, 
                           f"refusing to certify")
     if const != 1.0:
         notes.append(f"Zames-Falb: ||xi_k||_P <= {const:.4g} rate^k ||xi_0||_P (filter started at zero)")
-    return ClosedLoopCertificate(True, float(rate), lower, loop.layers_per_step, loop.warm_start, region,
-                                 None, mult_label, P, margins, stats, sim, rho_a, tuple(notes), loop,
-                                 const, point)
+    return ClosedLoopCertificate(True, float(rate), lower if region is None else rho_origin,
+                                 loop.layers_per_step, loop.warm_start, region, None, mult_label, P, margins,
+                                 stats, sim, rho_a, tuple(notes), loop, const, point, lb_vertex)
+
+
+def _class_lower_bound(loop, multiplier):
+    """Largest spectral radius of the lifted loop over linear gains in the class certified.
+
+    ``"circle"`` / ``"zames-falb"`` treat every channel as its own function:
+    diagonal gains ``S`` in ``{0, 1}^channels``
+    (:func:`lurie_cert.certify.vertex_lower_bound`).  ``"repeated"`` knows that
+    the channels of a group apply one function ``g``; ``g(z) = s z`` with
+    ``s`` in [0, 1] is in its class, one ``s`` per group, so its vertices are
+    ``{0, 1}^groups`` (a diagonal ``S`` that mixes slopes within a group is
+    not one function and is no lower bound for it).
+    """
+    from .certify import vertex_lower_bound
+
+    if loop.exact:
+        # the implicit channel: g linear with slope s gives y* = (I - s D)^-1 ζ(x) (s < 1 here)
+        return _spectral_radius(loop.A)
+    if multiplier != "repeated":
+        return vertex_lower_bound(loop.lurie())
+    system = loop.lurie()
+    groups = np.unique(loop.group)
+    best = 0.0
+    for bits in range(2 ** min(groups.size, 12)):
+        s = np.zeros(loop.n_channels)
+        for i, g in enumerate(groups):
+            if (bits >> i) & 1:
+                s[loop.group == g] = 1.0
+        best = max(best, _spectral_radius(system.gain_system(s)))
+    return best
 
 
 def _simulation_starts(loop, P, region, *, seed, count=24):

@@ -39,7 +39,7 @@ OUT = ROOT / "reports" / "closed_loop.md"
 CERT_LAYERS = {"seed": {"warm": (1, 2, 3, 4), "cold": (1, 2, 3, 4)},
                "double_integrator": {"warm": (1, 2, 3), "cold": (1, 2, 3, 4)},
                "afti16": {"warm": (1,), "cold": (1, 2)},
-               "masses": {"warm": (), "cold": (1,)}}
+               "masses": {"warm": (), "cold": ()}}
 #: Layers per sample simulated for the convergence test.
 SIM_LAYERS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
 

@@ -169,7 +169,8 @@ def test_afti16_gets_no_global_certificate(afti_cert):
     c = afti_cert
     rho_a = max(abs(np.linalg.eigvals(afti16().A)))
     assert rho_a > 1.3
-    assert c.lower_bound >= rho_a - 1e-12  # > 1: no global rate
+    # linear gains in the class give the lifted loop a spectral radius above rho(A) > 1
+    assert c.vertex_lower_bound >= rho_a - 1e-12
     assert not (c.certified and c.region is None)
     text = c.reason if not c.certified else " ".join(c.notes)
     assert "open-loop exponentially unstable" in text and "only regional" in text
@@ -179,6 +180,9 @@ def test_afti16_regional_certificate_holds_inside_its_region(afti_cert):
     c = afti_cert
     assert c.certified and c.region is not None  # regional
     assert 0 < c.rate < 1
+    # no rate near the origin can beat the loop's spectral radius there (no constraint active)
+    rho0 = max(abs(np.linalg.eigvals(c.loop.A)))
+    assert c.lower_bound == pytest.approx(rho0) and rho0 < c.rate
     assert verify_loop_point(c.loop, c.point, c.rate, MARGIN)[0]
     P = np.asarray(c.region["lyapunov"])
     # the ellipsoid lies inside every slab |theta C_c xi| <= d_c (exactly)

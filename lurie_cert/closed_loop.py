@@ -11,7 +11,7 @@ row scaling ``s``, unrolling gain ``K``; :mod:`lurie_cert.network`) runs
     u_k     = sat(u_net) = u_net - dz(u_net),           (actuator bounds)
     x_{k+1} = A x_k + B u_k.
 
-Warm start (the paper's closed loop, DESIGN-NOTES §1): ``v^0`` of sample
+Warm start (the paper's closed loop, docs/design-notes.md §1): ``v^0`` of sample
 ``k+1`` is ``v^J`` of sample ``k``.  Cold start: ``v^0 = 0`` at every sample.
 The first move is clipped to the input bounds before it reaches the plant
 (``saturate=True``, the default): an unrolled network's output need not
@@ -71,7 +71,7 @@ dead zone of a unit is centred at an ``x``-dependent point, and the sector
 description has to be written about the moving equilibrium ``v*(x)``
 (``σ(v) - σ(v*(x))`` is slope-restricted, but ``v*(x)`` is a PWA function
 of the plant state, not a state of the loop).  With more units than
-decision variables ``D`` also has eigenvalue 1 (DESIGN-NOTES §2), a
+decision variables ``D`` also has eigenvalue 1 (docs/design-notes.md §2), a
 neutral direction of the carried network state.  This module refuses such
 problems with that reason; it certifies input-bounded problems.
 
@@ -142,7 +142,7 @@ __all__ = [
 
 #: Multipliers of :func:`certify_closed_loop`.
 MULTIPLIERS = ("repeated", "circle", "zames-falb")
-#: Above this many channels the SDP uses SCS instead of Clarabel (DESIGN-NOTES §6).
+#: Above this many channels the SDP uses SCS instead of Clarabel (docs/design-notes.md §6).
 CLARABEL_MAX_CHANNELS = 60
 #: Refuse SDPs larger than this many channels (the LMI has 2 n_state + channels rows).
 MAX_CHANNELS = 400
@@ -653,7 +653,7 @@ class _LoopSDP:
         # -(LMI) in the direct form [A B]'P[A B] - blkdiag(ρ²P, 0) + W <= 0 of
         # multipliers.dissipation_matrix: nx + nch rows instead of the Schur
         # form's 2 nx + nch (lmi_expression), which matters for Clarabel, whose
-        # cost grows with the sixth power of a cone's size (DESIGN-NOTES §6).
+        # cost grows with the sixth power of a cone's size (docs/design-notes.md §6).
         Z = np.zeros((nx, nch))
         R = cp.bmat([[self.rho2 * self.P, Z], [Z.T, np.zeros((nch, nch))]])
         M = R - AB.T @ self.P @ AB - W

@@ -21,7 +21,7 @@ def register(sub):
     start.add_argument("--warm-start", dest="warm_start", action="store_true", default=True,
                        help="carry the last iterate into the next sample (default)")
     start.add_argument("--cold-start", dest="warm_start", action="store_false",
-                       help="start the network from zero at every sample")
+                       help="start the network from zero at every sample (default: warm start)")
     p.add_argument("--gain", help="unrolling gain K: a number (K = number*I), a gain file K.npz from "
                                   "'synthesize --out' (its own scaling is used) or a bare .npy/.csv matrix "
                                   "(default 0)")
@@ -42,7 +42,8 @@ def register(sub):
     p.add_argument("--regional-rate", type=float, metavar="RHO",
                    help="rate at which a regional ellipsoid is maximised (default: halfway between the "
                         "loop's rate at the origin and 1)")
-    p.add_argument("--solver", choices=("auto", "clarabel", "scs"), default="auto")
+    p.add_argument("--solver", choices=("auto", "clarabel", "scs"), default="auto",
+                   help="SDP solver (default auto: Clarabel up to 60 channels, SCS above)")
     add_json(p)
     p.set_defaults(func=run)
 

@@ -123,10 +123,13 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from ._util import jsonable, readonly
 from .errors import DimensionError, InputError
 from .network import as_gain, implicit_network, unroll
 
@@ -134,9 +137,12 @@ __all__ = [
     "ClosedLoop",
     "ClosedLoopCertificate",
     "LoopTrajectory",
+    "LayerSearch",
     "closed_loop",
     "certify_closed_loop",
     "min_layers",
+    "verify_loop_point",
+    "supply_matrix",
     "MULTIPLIERS",
 ]
 
@@ -154,9 +160,21 @@ _THETAS = (1.0, 0.75, 0.5)
 
 
 def _readonly(a):
-    a = np.array(a, dtype=float)
-    a.setflags(write=False)
-    return a
+    """A read-only float copy (the arrays a result holds)."""
+    return readonly(np.array(a, dtype=float))
+
+
+def _flag(value, name):
+    """``value`` as a bool; anything but True/False is refused, naming the option."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise InputError(f"{name}: expected True or False, found {value!r}")
+    return bool(value)
+
+
+def _progress_iv(progress):
+    if progress is not None and not callable(progress):
+        raise InputError("progress: expected a callable taking one string, or None")
+    return progress
 
 
 # --------------------------------------------------------------------------
@@ -216,38 +234,40 @@ class ClosedLoop:
         object.__setattr__(self, "bounded_inputs", b)
 
     @property
-    def n_state(self):
+    def n_state(self) -> int:
         """Lifted states: ``n + p`` (warm start) or ``n``."""
         return self.A.shape[0]
 
     @property
-    def n_channels(self):
+    def n_channels(self) -> int:
+        """Channels (dead zones) of the lifted system: ``J p + m`` (bounded inputs ``m``)."""
         return self.B.shape[1]
 
     @property
-    def exact(self):
+    def exact(self) -> bool:
         """True for the exact MPC loop (the network's fixed point, ``J → ∞``)."""
         return self.layers_per_step is None
 
     @property
-    def label(self):
+    def label(self) -> str:
+        """What the loop is, in words (``"2 layers per sample, warm-started"``)."""
         if self.exact:
             return "exact MPC loop"
         start = "warm-started" if self.warm_start else "cold-started"
         return f"{self.layers_per_step} layer{'s' if self.layers_per_step != 1 else ''} per sample, {start}"
 
-    def lurie(self):
+    def lurie(self) -> Any:
         """The lifted system as a :class:`~lurie_cert.lurie.LurieSystem` (slope [0, 1])."""
         from .lurie import LurieSystem
 
         return LurieSystem(self.A, self.B, self.C, self.D, (0.0, 1.0), f"closed loop ({self.label})")
 
-    def phi(self, y):
+    def phi(self, y: np.ndarray) -> np.ndarray:
         """The channels' dead zones at ``y`` (``(channels,)`` or ``(batch, channels)``)."""
         y = np.asarray(y, dtype=float)
         return y - np.clip(y, self.lo, self.hi)
 
-    def outputs(self, xi):
+    def outputs(self, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Solve ``y = C ξ + D φ(y)`` by forward substitution; return ``(y, φ)``.
 
         Channels are ordered so that ``D`` is strictly lower triangular
@@ -264,12 +284,12 @@ class ClosedLoop:
             f[c] = y[c] - min(max(y[c], self.lo[c]), self.hi[c])
         return y, f
 
-    def step(self, xi):
+    def step(self, xi: np.ndarray) -> np.ndarray:
         """One sample of the lifted system with the true dead zones (for checks)."""
         _, f = self.outputs(xi)
         return self.A @ np.asarray(xi, dtype=float) + self.B @ f
 
-    def initial_state(self, x0, v0=None):
+    def initial_state(self, x0: np.ndarray, v0: np.ndarray | None = None) -> np.ndarray:
         """Lifted state ``ξ_0`` after the first sample's network evaluation.
 
         Warm start: ``(x0, w_0)`` with ``w_0`` the last iterate of the ``J``
@@ -291,7 +311,8 @@ class ClosedLoop:
             raise InputError("x0 must be finite")
         return x0
 
-    def simulate(self, x0, steps, *, v0=None, xi0=None):
+    def simulate(self, x0: np.ndarray | None, steps: int, *, v0: np.ndarray | None = None,
+                 xi0: np.ndarray | None = None) -> LoopTrajectory:
         """Run the loop with the actual network code (:func:`lurie_cert.network.unroll`).
 
         Parameters
@@ -314,7 +335,7 @@ class ClosedLoop:
         A, B = np.asarray(self.problem.A), np.asarray(self.problem.B)
         m = B.shape[1]
         umin, umax = np.asarray(self.problem.u_min), np.asarray(self.problem.u_max)
-        steps = int(steps)
+        steps = _count_iv(steps, "steps")
         if self.exact:
             return self._simulate_exact(x0 if xi0 is None else np.asarray(xi0)[: self.n_plant], steps)
         if xi0 is not None:
@@ -348,7 +369,7 @@ class ClosedLoop:
         return LoopTrajectory(np.array(xs), np.array(us).reshape(-1, m), np.array(unets).reshape(-1, m),
                               np.array(xis))
 
-    def simulate_many(self, X0, steps, *, record=False):
+    def simulate_many(self, X0: np.ndarray, steps: int, *, record: bool = False) -> np.ndarray:
         """Run the loop from many plant states at once (network started at zero).
 
         The same code path as :meth:`simulate` (``unroll``, clip, plant),
@@ -361,13 +382,14 @@ class ClosedLoop:
         A, B = np.asarray(self.problem.A), np.asarray(self.problem.B)
         m = B.shape[1]
         umin, umax = np.asarray(self.problem.u_min), np.asarray(self.problem.u_max)
+        steps, record = _count_iv(steps, "steps"), _flag(record, "record")
         X = np.array(np.atleast_2d(X0), dtype=float)
         if X.shape[1] != self.n_plant:
             raise DimensionError(f"states must have {self.n_plant} columns, found {X.shape[1]}")
         V = None
         out_x = [X.copy()] if record else None
         with np.errstate(over="ignore", invalid="ignore"):
-            for _ in range(int(steps)):
+            for _ in range(steps):
                 out = unroll(self.net, X, depth=self.layers_per_step, gain=self.gain, V0=V)
                 u = out.u[:, :m]
                 if self.saturate:
@@ -405,6 +427,12 @@ class LoopTrajectory:
     xi: np.ndarray
 
 
+def _count_iv(value, name):
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise InputError(f"{name}: expected a non-negative integer, found {value!r}")
+    return int(value)
+
+
 def _channel_key(lo, hi):
     """Group key and scale of a dead zone: ``φ(y) = g(α y)/α`` with ``g`` fixed by the key."""
     if np.isfinite(hi) and hi > 0:
@@ -433,7 +461,7 @@ def _loop_iv(problem, layers_per_step, warm_start, saturate):
         raise NotStraddling(f"the input bounds of u[{k}] ([{umin[k]:g}, {umax[k]:g}]) exclude 0, so the "
                             "origin is not an equilibrium of the loop; the certificates here are about "
                             "the origin")
-    return bool(warm_start), bool(saturate)
+    return _flag(warm_start, "warm_start"), _flag(saturate, "saturate")
 
 
 class NotStraddling(InputError):
@@ -444,8 +472,9 @@ class StateDependentThresholds(Exception):
     """The network's thresholds depend on x (state constraints): refused with the reason."""
 
 
-def closed_loop(problem, *, layers_per_step, warm_start=True, gain=0.0, scaling="jacobi",
-                saturate=True):
+def closed_loop(problem: Any, *, layers_per_step: int | None, warm_start: bool = True,
+                gain: float | np.ndarray = 0.0, scaling: str | np.ndarray = "jacobi",
+                saturate: bool = True) -> ClosedLoop:
     """Build the lifted Lurie system of the plant under a ``J``-layer network.
 
     Parameters
@@ -728,7 +757,7 @@ def _margin_of(lo, hi):
     return float(min(hi, -lo))
 
 
-def supply_matrix(loop, point):
+def supply_matrix(loop: ClosedLoop, point: dict) -> np.ndarray:
     """Numeric supply ``W`` (``z' W z >= 0`` along trajectories in the region) at a projected point."""
     nx, nch = loop.n_state, loop.n_channels
     Ep = np.hstack([loop.C, loop.D - np.eye(nch)])
@@ -746,7 +775,7 @@ def supply_matrix(loop, point):
     return 0.5 * (W + W.T)
 
 
-def verify_loop_point(loop, point, rho, margin):
+def verify_loop_point(loop: ClosedLoop, point: dict, rho: float, margin: float) -> tuple[bool, dict]:
     """Independent numpy check of (LMI) at ``rho`` for a projected point.
 
     Returns ``(ok, margins)``: ``lmi = -λ_max(Q)/scale`` and
@@ -861,21 +890,22 @@ class ClosedLoopCertificate:
             object.__setattr__(self, "lyapunov", _readonly(self.lyapunov))
 
     @property
-    def status(self):
+    def status(self) -> str:
         """``"certified"`` or ``"not certified"``."""
         return "certified" if self.certified else "not certified"
 
     @property
-    def regional(self):
+    def regional(self) -> bool:
+        """True for a regional certificate (an invariant ellipsoid), False for a global one or none."""
         return self.region is not None
 
-    def norm(self, xi):
+    def norm(self, xi: np.ndarray) -> np.ndarray:
         """``||ξ||_P`` (rows of a 2-D array each)."""
         P = self.lyapunov
         xi = np.asarray(xi, dtype=float)
         return np.sqrt(np.maximum(np.einsum("...i,ij,...j->...", xi, P, xi), 0.0))
 
-    def contains(self, x0, v0=None):
+    def contains(self, x0: np.ndarray, v0: np.ndarray | None = None) -> bool:
         """True if the loop started at ``x0`` (network from ``v0``) is inside the certified set."""
         if not self.certified:
             return False
@@ -884,7 +914,8 @@ class ClosedLoopCertificate:
         xi = self.loop.initial_state(x0, v0)
         return bool(self.norm(xi) <= 1.0)
 
-    def summary(self):
+    def summary(self) -> str:
+        """The certificate for people: kind, rate, region or reason, bounds and margins."""
         what = self.loop.label if self.loop is not None else "closed loop"
         lines = []
         if self.certified:
@@ -908,7 +939,9 @@ class ClosedLoopCertificate:
         lines.extend(f"  {n}" for n in self.notes)
         return "\n".join(lines)
 
-    def to_json(self):
+    def to_json(self) -> dict:
+        """Strict-JSON data: ``status``, ``certified``, ``rate``, ``layers_per_step``, ``warm_start``,
+        ``region`` (None when global), ``lower_bound``, ``reason``, then the details."""
         out = {
             "status": self.status,
             "certified": bool(self.certified),
@@ -932,21 +965,7 @@ class ClosedLoopCertificate:
             out.update({"saturate": bool(self.loop.saturate), "channels": int(self.loop.n_channels),
                         "lifted_states": int(self.loop.n_state),
                         "scaling": self.loop.net.scaling, "units": int(self.loop.net.n_units)})
-        return _jsonable(out)
-
-
-def _jsonable(v):
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, (np.floating, np.integer)):
-        return _jsonable(v.item())
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    return v
+        return jsonable(out)
 
 
 def _spectral_radius(M):
@@ -1038,10 +1057,12 @@ def _simulated_rate(loop, P, starts, steps, const=1.0):
     return worst
 
 
-def certify_closed_loop(problem, *, layers_per_step, warm_start=True, gain=0.0, scaling="jacobi",
-                        multiplier="repeated", saturate=True, regional=True, regional_rate=None,
-                        rate_tol=1e-3, margin=1e-8, solver="auto", simulate=True, seed=0,
-                        progress=None):
+def certify_closed_loop(problem: Any, *, layers_per_step: int | None, warm_start: bool = True,
+                        gain: float | np.ndarray = 0.0, scaling: str | np.ndarray = "jacobi",
+                        multiplier: str = "repeated", saturate: bool = True, regional: bool = True,
+                        regional_rate: float | None = None, rate_tol: float = 1e-3, margin: float = 1e-8,
+                        solver: str = "auto", simulate: bool = True, seed: int = 0,
+                        progress: Callable[[str], Any] | None = None) -> ClosedLoopCertificate:
     """Certify the closed loop of ``problem``'s plant under a ``J``-layer network.
 
     Parameters
@@ -1085,14 +1106,8 @@ def certify_closed_loop(problem, *, layers_per_step, warm_start=True, gain=0.0, 
     -------
     ClosedLoopCertificate
     """
-    if multiplier not in MULTIPLIERS:
-        raise InputError(f"multiplier: expected one of {', '.join(MULTIPLIERS)}, found {multiplier!r}")
-    if not (0 < float(rate_tol) < 0.5):
-        raise InputError(f"rate_tol: expected a number in (0, 0.5), found {rate_tol}")
-    if not (0 < float(margin) < 1e-2):
-        raise InputError(f"margin: expected a relative margin in (0, 1e-2), found {margin}")
-    if regional_rate is not None and not (0 < float(regional_rate) < 1):
-        raise InputError(f"regional_rate: expected a number in (0, 1), found {regional_rate}")
+    rate_tol, margin, regional_rate = _certify_iv(multiplier, regional, regional_rate, rate_tol, margin,
+                                                  simulate, seed, progress)
     A = np.asarray(problem.A, float) if hasattr(problem, "A") else None
     rho_a = _spectral_radius(A) if A is not None else math.nan
     try:
@@ -1176,6 +1191,36 @@ def certify_closed_loop(problem, *, layers_per_step, warm_start=True, gain=0.0, 
     return ClosedLoopCertificate(True, float(rate), lower if region is None else rho_origin,
                                  loop.layers_per_step, loop.warm_start, region, None, mult_label, P, margins,
                                  stats, sim, rho_a, tuple(notes), loop, const, point, lb_vertex)
+
+
+def _number(value, name):
+    if isinstance(value, bool):
+        raise InputError(f"{name}: expected a number, found {value!r}")
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise InputError(f"{name}: expected a number, found {value!r}") from None
+
+
+def _certify_iv(multiplier, regional, regional_rate, rate_tol, margin, simulate, seed, progress):
+    """The options of :func:`certify_closed_loop` (the loop's own are checked by :func:`closed_loop`)."""
+    if multiplier not in MULTIPLIERS:
+        raise InputError(f"multiplier: expected one of {', '.join(MULTIPLIERS)}, found {multiplier!r}")
+    _flag(regional, "regional")
+    _flag(simulate, "simulate")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+        raise InputError(f"seed: expected an integer, found {seed!r}")
+    _progress_iv(progress)
+    rate_tol, margin = _number(rate_tol, "rate_tol"), _number(margin, "margin")
+    if not (0 < rate_tol < 0.5):
+        raise InputError(f"rate_tol: expected a number in (0, 0.5), found {rate_tol}")
+    if not (0 < margin < 1e-2):
+        raise InputError(f"margin: expected a relative margin in (0, 1e-2), found {margin}")
+    if regional_rate is not None:
+        regional_rate = _number(regional_rate, "regional_rate")
+        if not (0 < regional_rate < 1):
+            raise InputError(f"regional_rate: expected a number in (0, 1), found {regional_rate}")
+    return rate_tol, margin, regional_rate
 
 
 def _class_lower_bound(loop, multiplier):
@@ -1351,24 +1396,110 @@ def _regional(loop, multiplier, rate, margin, solver_name, stats, say):
     return point["rate"], P_reg, margins, region, multiplier if multiplier == "repeated" else "circle", 1.0, point
 
 
-def min_layers(problem, *, warm_start=True, max_layers=16, x_radius=None, progress=None, **options):
+@dataclass(frozen=True)
+class LayerSearch:
+    """Result of :func:`min_layers`: the fewest layers per sample that certify, and every ``J`` tried.
+
+    Attributes
+    ----------
+    certificate : ClosedLoopCertificate or None
+        The verified certificate at the fewest layers found (None: none up to ``max_layers``).
+    tried : tuple of (int, bool)
+        Every ``J`` tried, in increasing order, with whether it certified.
+    max_layers : int
+    warm_start : bool
+    x_radius : float or None
+        A regional certificate counted only if its ball of plant states had at least this radius.
+    """
+
+    certificate: ClosedLoopCertificate | None
+    tried: tuple
+    max_layers: int
+    warm_start: bool
+    x_radius: float | None = None
+
+    METHOD = ("doubling from J = 1, then bisection between the last failure and the first success "
+              "(assumes certifiability is monotone in J there)")
+
+    @property
+    def certified(self) -> bool:
+        """True when some ``J <= max_layers`` certified."""
+        return self.certificate is not None
+
+    @property
+    def layers_per_step(self) -> int | None:
+        """The fewest layers per sample found (None when none certified)."""
+        return None if self.certificate is None else self.certificate.layers_per_step
+
+    @property
+    def reason(self) -> str | None:
+        """Why no layer count was found (None when one was)."""
+        if self.certificate is not None:
+            return None
+        where = f" from every ||x0|| <= {self.x_radius:g}" if self.x_radius is not None else ""
+        start = "warm-started" if self.warm_start else "cold-started"
+        return f"no layer count up to {self.max_layers} certifies the {start} loop{where}"
+
+    def summary(self) -> str:
+        """The search for people: the fewest ``J`` found and every ``J`` tried."""
+        marks = ", ".join(f"J = {j} {'certified' if ok else 'not'}" for j, ok in self.tried)
+        if self.certificate is None:
+            return f"NOT CERTIFIED: {self.reason}\n  tried {marks}"
+        return (f"fewest layers per sample that certify: {self.layers_per_step} ({marks})\n"
+                + self.certificate.summary())
+
+    def to_json(self) -> dict:
+        """The certificate's keys (``status`` ... ``reason``; all None but ``warm_start`` when none
+        certified), plus ``search``: the method, ``max_layers`` and every ``J`` tried."""
+        if self.certificate is not None:
+            out = self.certificate.to_json()
+        else:
+            out = {"status": "not certified", "certified": False, "rate": None, "layers_per_step": None,
+                   "warm_start": self.warm_start, "region": None, "lower_bound": None, "reason": self.reason}
+        out["search"] = {"method": self.METHOD, "max_layers": self.max_layers, "x_radius": self.x_radius,
+                         "tried": [{"layers_per_step": j, "certified": ok} for j, ok in self.tried]}
+        return jsonable(out)
+
+
+def min_layers(problem: Any, *, warm_start: bool = True, max_layers: int = 16, x_radius: float | None = None,
+               progress: Callable[[str], Any] | None = None, **options: Any) -> LayerSearch:
     """Fewest layers per sample whose loop is certified (doubling, then bisection).
 
     Doubles ``J = 1, 2, 4, ...`` up to ``max_layers`` until a certificate is
     found, then bisects between the last failure and the first success.
     The bisection assumes that certifiability is monotone in ``J`` between
-    those two; the ``J`` returned is certified (verified) either way.  With
-    ``x_radius`` a regional certificate counts only if its ball of plant
-    states has at least that radius.
+    those two; the ``J`` returned is certified (verified) either way.
+
+    Parameters
+    ----------
+    problem : MPCProblem
+    warm_start : bool, optional
+        Warm-started loops (default) or cold-started.
+    max_layers : int, optional
+        The largest ``J`` tried (default 16).
+    x_radius : float, optional
+        A regional certificate counts only if its ball of plant states
+        (``region["x_radius"]``) has at least this radius.
+    progress : callable, optional
+        Called with one-line strings.
+    **options
+        Passed to :func:`certify_closed_loop` (``gain``, ``scaling``,
+        ``multiplier``, ...).
 
     Returns
     -------
-    (ClosedLoopCertificate or None, list of (J, certified))
-        The certificate at the fewest layers found (None if none up to
-        ``max_layers``) and every ``J`` tried.
+    LayerSearch
     """
+    warm_start = _flag(warm_start, "warm_start")
     if isinstance(max_layers, bool) or not isinstance(max_layers, (int, np.integer)) or max_layers < 1:
-        raise InputError(f"max_layers must be a positive integer, found {max_layers!r}")
+        raise InputError(f"max_layers: expected a positive integer, found {max_layers!r}")
+    if x_radius is not None:
+        x_radius = _number(x_radius, "x_radius")
+        if not (0 < x_radius < math.inf):
+            raise InputError(f"x_radius: expected a positive finite number, found {x_radius}")
+    _progress_iv(progress)
+    if "layers_per_step" in options:
+        raise InputError("layers_per_step: min_layers searches it; give max_layers instead")
     tried = {}
 
     def ok(J):
@@ -1386,8 +1517,9 @@ def min_layers(problem, *, warm_start=True, max_layers=16, x_radius=None, progre
     while J <= max_layers and not ok(J):
         last_bad = J
         J = min(2 * J, max_layers) if J < max_layers else J + 1
+    marks = lambda: tuple(sorted((j, g) for j, (g, _) in tried.items()))  # noqa: E731
     if J > max_layers:
-        return None, sorted((j, g) for j, (g, _) in tried.items())
+        return LayerSearch(None, marks(), int(max_layers), warm_start, x_radius)
     lo, hi = last_bad, J
     while hi - lo > 1:
         mid = (lo + hi) // 2
@@ -1395,4 +1527,4 @@ def min_layers(problem, *, warm_start=True, max_layers=16, x_radius=None, progre
             hi = mid
         else:
             lo = mid
-    return tried[hi][1], sorted((j, g) for j, (g, _) in tried.items())
+    return LayerSearch(tried[hi][1], marks(), int(max_layers), warm_start, x_radius)

@@ -3,16 +3,16 @@
 The tests know the answer by simulation: the lifted Lurie system reproduces
 the actual network code sample by sample, and no simulated trajectory of the
 actual loop (network via ``unroll``, actuator clip, plant) decays slower than
-its certified rate, globally on the seed and inside the region on AFTI-16.
+its certified rate, globally on the seed and inside the region on AFTI-16
+(``examples/suite/afti16.toml``: open-loop unstable, input bounds only).
 """
 
 import json
 
 import numpy as np
 import pytest
-import scipy.linalg as sla
 
-from lurie_cert import MPCProblem
+from lurie_cert import InputError, MPCProblem
 from lurie_cert.cli import main
 from lurie_cert.closed_loop import (
     certify_closed_loop,
@@ -23,20 +23,18 @@ from lurie_cert.closed_loop import (
 from lurie_cert.io import load_problem
 from lurie_cert.simulate import simulate_mpc
 
-from conftest import PAPER_TOML, problem_tables, write_toml
+from conftest import PAPER_TOML, ROOT
 
 MARGIN = 1e-8
+SUITE = ROOT / "examples" / "suite"
+AFTI16_TOML = SUITE / "afti16.toml"
+#: The keys of the command's JSON (issue 12), for every outcome.
+KEYS = {"status", "certified", "rate", "layers_per_step", "warm_start", "region", "lower_bound", "reason"}
 
 
-def afti16(N=10):
-    """AFTI-16 (Kapasouris, Athans & Stein 1988; Bemporad's MPC examples): ZOH at Ts = 0.05, |u| <= 25."""
-    Ac = np.array([[-0.0151, -60.5651, 0, -32.174], [-0.0001, -1.3411, 0.9929, 0],
-                   [0.00018, 43.2541, -0.86939, 0], [0, 0, 1, 0]])
-    Bc = np.array([[-2.516, -13.136], [-0.1689, -0.2514], [-17.251, -1.5766], [0, 0]])
-    E = sla.expm(np.block([[Ac, Bc], [np.zeros((2, 6))]]) * 0.05)
-    C = np.array([[0, 1, 0, 0], [0, 0, 0, 1.0]])
-    return MPCProblem.from_arrays(E[:4, :4], E[:4, 4:], C.T @ C + 1e-3 * np.eye(4), 0.1 * np.eye(2), N=N,
-                                  u_min=[-25, -25], u_max=[25, 25])
+@pytest.fixture(scope="module")
+def afti16():
+    return load_problem(AFTI16_TOML)
 
 
 @pytest.fixture(scope="module")
@@ -51,8 +49,17 @@ def seed_cert(seed):
 
 
 @pytest.fixture(scope="module")
-def afti_cert():
-    return certify_closed_loop(afti16(), layers_per_step=1, warm_start=False)
+def afti_cert(afti16):
+    """AFTI-16 of the suite, one layer per sample, cold-started: regional (about 8 s)."""
+    return certify_closed_loop(afti16, layers_per_step=1, warm_start=False)
+
+
+def _in_ellipsoid(P, count, rng, *, inner=0.0):
+    """Random points of ``{xi' P xi <= 1}``, radii uniform in [inner, 1] along random directions."""
+    ev, U = np.linalg.eigh(P)
+    Z = rng.standard_normal((count, P.shape[0]))
+    Z /= np.linalg.norm(Z, axis=1, keepdims=True)
+    return (Z * rng.uniform(inner, 1.0, size=(count, 1))) @ (U / np.sqrt(ev)).T
 
 
 def _decay_ok(cert, traj):
@@ -156,27 +163,47 @@ def test_repeated_multiplier_is_never_worse_than_circle(seed, seed_cert):
     assert seed_cert.rate <= circle.rate + 2e-3
 
 
-def test_min_layers_on_the_seed(seed):
-    cert, tried = min_layers(seed, warm_start=False, max_layers=4, simulate=False)
-    assert cert is not None and cert.layers_per_step == 1 and tried == [(1, True)]
+@pytest.mark.parametrize("warm", [True, False])
+def test_min_layers_on_the_seed(seed, warm):
+    search = min_layers(seed, warm_start=warm, max_layers=4, simulate=False)
+    assert search.certified and search.layers_per_step == 1 and search.tried == ((1, True),)
+    assert search.certificate.warm_start is warm and search.certificate.region is None
+    assert verify_loop_point(search.certificate.loop, search.certificate.point, search.certificate.rate,
+                             MARGIN)[0]
+    data = search.to_json()
+    assert KEYS <= set(data) and data["search"]["tried"] == [{"layers_per_step": 1, "certified": True}]
+    assert isinstance(search.summary(), str) and "fewest layers per sample" in search.summary()
+
+
+def test_min_layers_reports_the_failure(make_problem):
+    """State constraints: every J is refused, the search says so and certifies nothing."""
+    search = min_layers(make_problem(3, 2, 1, 4, state_bounds=True), max_layers=3)
+    assert not search.certified and search.certificate is None and search.layers_per_step is None
+    assert [j for j, _ in search.tried] == [1, 2, 3] and not any(ok for _, ok in search.tried)
+    assert "up to 3" in search.reason and search.to_json()["status"] == "not certified"
 
 
 # --------------------------------------------------------------------------
 # AFTI-16: open-loop unstable with bounded inputs -- never a global certificate
 
 
-def test_afti16_gets_no_global_certificate(afti_cert):
+def test_afti16_gets_no_global_certificate(afti16, afti_cert):
     c = afti_cert
-    rho_a = max(abs(np.linalg.eigvals(afti16().A)))
-    assert rho_a > 1.3
+    rho_a = max(abs(np.linalg.eigvals(afti16.A)))
+    assert rho_a > 1.3  # open-loop unstable (the continuous pole +5.45)
     # linear gains in the class give the lifted loop a spectral radius above rho(A) > 1
     assert c.vertex_lower_bound >= rho_a - 1e-12
     assert not (c.certified and c.region is None)
     text = c.reason if not c.certified else " ".join(c.notes)
     assert "open-loop exponentially unstable" in text and "only regional" in text
+    # the lower bound for the global rate (and the plant's spectral radius) is what blocks it
+    glob = certify_closed_loop(afti16, layers_per_step=1, warm_start=False, regional=False, simulate=False)
+    assert not glob.certified and glob.lower_bound >= rho_a and "only regional" in glob.reason
 
 
 def test_afti16_regional_certificate_holds_inside_its_region(afti_cert):
+    """Random states of the ellipsoid (half near its boundary): the actual 1-layer loop stays inside
+    and decays no slower than the certified rate in the certificate's norm."""
     c = afti_cert
     assert c.certified and c.region is not None  # regional
     assert 0 < c.rate < 1
@@ -184,29 +211,46 @@ def test_afti16_regional_certificate_holds_inside_its_region(afti_cert):
     rho0 = max(abs(np.linalg.eigvals(c.loop.A)))
     assert c.lower_bound == pytest.approx(rho0) and rho0 < c.rate
     assert verify_loop_point(c.loop, c.point, c.rate, MARGIN)[0]
+    assert not verify_loop_point(c.loop, c.point, rho0, MARGIN)[0]  # the check can fail
     P = np.asarray(c.region["lyapunov"])
+    assert np.allclose(P, c.lyapunov)
     # the ellipsoid lies inside every slab |theta C_c xi| <= d_c (exactly)
     Pinv = np.linalg.inv(P)
     th = c.region["theta"]
     for row, lo, hi in zip(c.loop.C, c.loop.lo, c.loop.hi):
         assert th * np.sqrt(row @ Pinv @ row) <= min(hi, -lo) * (1 + 1e-9)
     r = c.region["x_radius"]
-    assert r > 5.0  # at least the ball where the unconstrained first move stays within |u| <= 25
+    assert r > 0.2  # the smallest semi-axis of the ellipsoid (cold start: the lifted state is x)
+    assert r == pytest.approx(1 / np.sqrt(np.linalg.eigvalsh(P)[-1]))
     rng = np.random.default_rng(5)
-    for _ in range(12):
-        x0 = rng.standard_normal(4)
-        x0 *= r * rng.uniform(0.7, 1.0) / np.linalg.norm(x0)
+    saturated = 0
+    for x0 in np.vstack([_in_ellipsoid(P, 6, rng, inner=0.95), _in_ellipsoid(P, 6, rng)]):
         assert c.contains(x0)
-        traj = c.loop.simulate(x0, 150)
+        traj = c.loop.simulate(x0, 300)
         assert _decay_ok(c, traj)
         assert c.norm(traj.xi).max() <= 1.0 + 1e-9  # the region is invariant
+        saturated += bool(np.any(np.abs(traj.u_net) >= 25.0 - 1e-9))
+    assert saturated > 0  # the region reaches states where the input bound is active
     assert c.simulated_rate <= c.rate
 
 
+def test_afti16_network_loop_against_the_exact_mpc_loop(afti16, afti_cert):
+    """Inside the region both loops run side by side: the exact MPC loop's P-norm decays too, and
+    the 1-layer network loop stays within 1e-6 of it (one constraint active at a time there)."""
+    c = afti_cert
+    rng = np.random.default_rng(11)
+    for x0 in _in_ellipsoid(c.lyapunov, 2, rng, inner=0.95):
+        mpc = simulate_mpc(afti16, x0, 100)
+        net = c.loop.simulate(x0, 100)
+        assert np.abs(net.x - mpc.x).max() <= 1e-6 * np.abs(x0).max()
+        v = c.norm(mpc.x)
+        assert np.all(v <= c.rate ** np.arange(v.size) * v[0] * (1 + 1e-6))
+
+
 def test_afti16_region_is_not_everything(afti_cert):
-    """Far outside the region the saturated loop diverges: a global claim would be false."""
-    x0 = np.array([0.0, 0.0, 0.0, 50.0])  # pitch angle 50 degrees
-    traj = afti_cert.loop.simulate(x0, 200)
+    """Outside the region the saturated loop can diverge: a global claim would be false."""
+    x0 = np.array([0.0, 0.0, 0.0, 10.0])  # pitch angle 10 degrees: a vertex direction of the suite's box
+    traj = afti_cert.loop.simulate(x0, 400)
     assert not afti_cert.contains(x0)
     assert np.linalg.norm(traj.x[-1]) > 1e3 * np.linalg.norm(x0)
 
@@ -239,38 +283,125 @@ def test_cli_seed_json(capsys):
                           "--json")
     assert code == 0, err
     data = json.loads(out)
-    for key in ("certified", "rate", "layers_per_step", "warm_start", "region", "lower_bound", "reason",
-                "status"):
-        assert key in data
-    assert data["certified"] and data["status"] == "certified" and data["region"] is None
-    assert data["layers_per_step"] == 1 and data["warm_start"] is False
+    assert KEYS <= set(data)
+    assert data["certified"] is True and data["status"] == "certified" and data["region"] is None
+    assert data["layers_per_step"] == 1 and data["warm_start"] is False and data["reason"] is None
     assert data["lower_bound"] <= data["rate"] < 1
+    code, out, err = _cli(capsys, "closed-loop", str(PAPER_TOML), "--layers-per-step", "1")
+    assert code == 0 and out.startswith("CERTIFIED (global): 1 layer per sample, warm-started")
 
 
-def test_cli_afti16_is_regional_or_refused(tmp_path, capsys):
-    path = write_toml(tmp_path / "afti16.toml", problem_tables(afti16()))
-    code, out, err = _cli(capsys, "closed-loop", str(path), "--layers-per-step", "1", "--cold-start",
+def test_cli_min_layers(capsys):
+    code, out, err = _cli(capsys, "closed-loop", str(PAPER_TOML), "--min-layers", "--layers-per-step", "4",
+                          "--json")
+    assert code == 0, err
+    data = json.loads(out)
+    assert KEYS <= set(data) and data["certified"] and data["layers_per_step"] == 1
+    assert data["warm_start"] is True and data["region"] is None
+    assert data["search"]["max_layers"] == 4 and data["search"]["tried"][0]["layers_per_step"] == 1
+
+
+@pytest.mark.parametrize("extra", [["--layers-per-step", "1"], ["--min-layers", "--layers-per-step", "2"]])
+def test_cli_refusal_is_exit_1_with_the_reason(capsys, extra):
+    """A state-constrained suite problem: ran, refused with the reason (exit 1), every key present."""
+    path = SUITE / "double_integrator_state.toml"
+    code, out, err = _cli(capsys, "closed-loop", str(path), *extra, "--json")
+    assert code == 1, err
+    data = json.loads(out)
+    assert KEYS <= set(data)
+    assert data["status"] == "not certified" and data["certified"] is False and data["rate"] is None
+    assert data["region"] is None and data["reason"]
+    if "--min-layers" in extra:
+        assert data["layers_per_step"] is None and "up to 2" in data["reason"]
+        assert [t["layers_per_step"] for t in data["search"]["tried"]] == [1, 2]
+    else:
+        assert "state constraints" in data["reason"]
+    code, out, err = _cli(capsys, "closed-loop", str(path), *extra)
+    assert code == 1 and out.startswith("NOT CERTIFIED")
+
+
+def test_cli_afti16_is_regional_never_global(capsys):
+    code, out, err = _cli(capsys, "closed-loop", str(AFTI16_TOML), "--layers-per-step", "1", "--cold-start",
                           "--multiplier", "circle", "--json")
     data = json.loads(out)
-    assert code in (0, 1)
+    assert KEYS <= set(data)
+    assert code == (0 if data["certified"] else 1)
     assert not (data["certified"] and data["region"] is None)
     if data["certified"]:
-        assert data["region"]["x_radius"] > 0
+        assert data["region"]["x_radius"] > 0 and 0 < data["rate"] < 1
+        assert any("only regional" in n for n in data["notes"])
     else:
-        assert "regional" in data["reason"]
+        assert "only regional" in data["reason"]
 
 
 @pytest.mark.parametrize("argv,needle", [
-    (["--layers-per-step", "0"], "at least 1"),
-    ([], "--layers-per-step J is required"),
-    (["--layers-per-step", "1", "--gain", "nonsense"], "neither a number"),
-    (["--layers-per-step", "1", "--x-radius", "3"], "only applies with --min-layers"),
+    ([str(PAPER_TOML), "--layers-per-step", "0"], "at least 1"),
+    ([str(PAPER_TOML)], "--layers-per-step J is required"),
+    ([str(PAPER_TOML), "--layers-per-step", "1", "--gain", "nonsense"], "neither a number"),
+    ([str(PAPER_TOML), "--layers-per-step", "1", "--x-radius", "3"], "only applies with --min-layers"),
+    ([str(PAPER_TOML), "--layers-per-step", "1", "--regional-rate", "1.5"], "--regional-rate"),
+    ([str(PAPER_TOML), "--min-layers", "--x-radius", "-1"], "--x-radius"),
+    (["no/such/problem.toml", "--layers-per-step", "1"], "no/such/problem.toml"),
+    (["QP", "--layers-per-step", "1"], "not a raw [qp]"),
 ])
-def test_cli_bad_input_is_one_line_and_exit_2(capsys, argv, needle):
-    code, out, err = _cli(capsys, "closed-loop", str(PAPER_TOML), *argv)
+def test_cli_bad_input_is_one_line_and_exit_2(capsys, tmp_path, seed, argv, needle):
+    if argv[0] == "QP":
+        from lurie_cert import as_qp
+
+        from conftest import write_toml
+
+        qp = as_qp(seed)
+        argv = [str(write_toml(tmp_path / "qp.toml", {"qp": dict(H=qp.H, F=qp.F, G=qp.G, S_u=qp.S_u, w=qp.w,
+                                                                   m=1)})), *argv[1:]]
+    code, out, err = _cli(capsys, "closed-loop", *argv)
     assert code == 2
     assert out == ""
-    assert needle in err and err.count("\n") == 1
-    code, out, err = _cli(capsys, "closed-loop", str(PAPER_TOML), *argv, "--json")
+    assert needle in err and err.count("\n") == 1 and "Traceback" not in err
+    code, out, err = _cli(capsys, "closed-loop", *argv, "--json")
     data = json.loads(out)  # exactly one JSON object
     assert code == 2 and data["status"] == "bad_input" and needle in data["reason"]
+
+
+# --------------------------------------------------------------------------
+# the library's options are checked by name
+
+
+@pytest.mark.parametrize("options,needle", [
+    (dict(layers_per_step=0), "layers_per_step"),
+    (dict(layers_per_step=1.5), "layers_per_step"),
+    (dict(layers_per_step=1, warm_start="no"), "warm_start"),
+    (dict(layers_per_step=1, saturate=1), "saturate"),
+    (dict(layers_per_step=1, multiplier="popov"), "multiplier"),
+    (dict(layers_per_step=1, rate_tol="x"), "rate_tol"),
+    (dict(layers_per_step=1, margin=0.5), "margin"),
+    (dict(layers_per_step=1, regional_rate=1.0), "regional_rate"),
+    (dict(layers_per_step=1, simulate="yes"), "simulate"),
+    (dict(layers_per_step=1, solver="mosek"), "solver"),
+    (dict(layers_per_step=1, scaling="rows"), "scaling"),
+    (dict(layers_per_step=1, gain=[0.1, 0.2]), "gain"),
+    (dict(layers_per_step=1, progress="print"), "progress"),
+])
+def test_options_are_validated_by_name(seed, options, needle):
+    with pytest.raises(InputError, match=needle):
+        certify_closed_loop(seed, **options)
+
+
+@pytest.mark.parametrize("options,needle", [
+    (dict(max_layers=0), "max_layers"), (dict(warm_start=None), "warm_start"),
+    (dict(x_radius=-1.0), "x_radius"), (dict(layers_per_step=2), "layers_per_step"),
+])
+def test_min_layers_options_are_validated_by_name(seed, options, needle):
+    with pytest.raises(InputError, match=needle):
+        min_layers(seed, **options)
+
+
+def test_results_are_frozen_and_serialise(seed_cert):
+    import dataclasses
+
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        seed_cert.rate = 0.5
+    with pytest.raises(ValueError):
+        seed_cert.lyapunov[0, 0] = 1.0
+    data = json.loads(json.dumps(seed_cert.to_json(), allow_nan=False))
+    assert KEYS <= set(data) and data["rate"] == seed_cert.rate
+    assert isinstance(seed_cert.summary(), str)

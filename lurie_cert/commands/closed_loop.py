@@ -88,25 +88,9 @@ def run(args):
                    regional_rate=args.regional_rate, solver=args.solver)
     progress = progress_printer()
     if args.min_layers:
-        cap = args.layers_per_step or 16
-        cert, tried = min_layers(problem, warm_start=args.warm_start, max_layers=cap, x_radius=args.x_radius,
-                                 progress=progress, **options)
-        search = {"method": "doubling from J = 1, then bisection between the last failure and the first "
-                            "success (assumes certifiability is monotone in J there)",
-                  "max_layers": cap, "tried": [{"layers_per_step": j, "certified": ok} for j, ok in tried]}
-        if cert is None:
-            data = {"status": "not certified", "certified": False, "rate": None, "layers_per_step": None,
-                    "warm_start": args.warm_start, "region": None, "lower_bound": None,
-                    "reason": f"no layer count up to {cap} certifies the loop"
-                              + (f" from every ||x0|| <= {args.x_radius:g}" if args.x_radius else ""),
-                    "search": search}
-            return Outcome(1, data, f"NOT CERTIFIED: {data['reason']}\n  tried J = "
-                                    + ", ".join(str(j) for j, _ in tried))
-        data = cert.to_json()
-        data["search"] = search
-        marks = ", ".join(f"J = {j} {'certified' if ok else 'not'}" for j, ok in tried)
-        text = f"fewest layers per sample that certify: {cert.layers_per_step} ({marks})\n" + cert.summary()
-        return Outcome(0, data, text)
+        search = min_layers(problem, warm_start=args.warm_start, max_layers=args.layers_per_step or 16,
+                            x_radius=args.x_radius, progress=progress, **options)
+        return Outcome(0 if search.certified else 1, search.to_json(), search.summary())
     cert = certify_closed_loop(problem, layers_per_step=args.layers_per_step, warm_start=args.warm_start,
                                progress=progress, **options)
     return Outcome(0 if cert.certified else 1, cert.to_json(), cert.summary())

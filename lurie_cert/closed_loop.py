@@ -131,6 +131,8 @@ import numpy as np
 
 from ._util import jsonable, readonly
 from .errors import DimensionError, InputError
+from .lurie import LurieSystem
+from .mpc import MPCProblem
 from .network import as_gain, implicit_network, unroll
 
 __all__ = [
@@ -256,10 +258,8 @@ class ClosedLoop:
         start = "warm-started" if self.warm_start else "cold-started"
         return f"{self.layers_per_step} layer{'s' if self.layers_per_step != 1 else ''} per sample, {start}"
 
-    def lurie(self) -> Any:
+    def lurie(self) -> LurieSystem:
         """The lifted system as a :class:`~lurie_cert.lurie.LurieSystem` (slope [0, 1])."""
-        from .lurie import LurieSystem
-
         return LurieSystem(self.A, self.B, self.C, self.D, (0.0, 1.0), f"closed loop ({self.label})")
 
     def phi(self, y: np.ndarray) -> np.ndarray:
@@ -445,8 +445,6 @@ def _channel_key(lo, hi):
 
 
 def _loop_iv(problem, layers_per_step, warm_start, saturate):
-    from .mpc import MPCProblem
-
     if not isinstance(problem, MPCProblem):
         raise InputError("the closed loop needs the plant: give an MPC problem ([system], [cost], ...), "
                          "not a raw QP")
@@ -472,7 +470,7 @@ class StateDependentThresholds(Exception):
     """The network's thresholds depend on x (state constraints): refused with the reason."""
 
 
-def closed_loop(problem: Any, *, layers_per_step: int | None, warm_start: bool = True,
+def closed_loop(problem: MPCProblem, *, layers_per_step: int | None, warm_start: bool = True,
                 gain: float | np.ndarray = 0.0, scaling: str | np.ndarray = "jacobi",
                 saturate: bool = True) -> ClosedLoop:
     """Build the lifted Lurie system of the plant under a ``J``-layer network.
@@ -1057,7 +1055,7 @@ def _simulated_rate(loop, P, starts, steps, const=1.0):
     return worst
 
 
-def certify_closed_loop(problem: Any, *, layers_per_step: int | None, warm_start: bool = True,
+def certify_closed_loop(problem: MPCProblem, *, layers_per_step: int | None, warm_start: bool = True,
                         gain: float | np.ndarray = 0.0, scaling: str | np.ndarray = "jacobi",
                         multiplier: str = "repeated", saturate: bool = True, regional: bool = True,
                         regional_rate: float | None = None, rate_tol: float = 1e-3, margin: float = 1e-8,
@@ -1461,7 +1459,7 @@ class LayerSearch:
         return jsonable(out)
 
 
-def min_layers(problem: Any, *, warm_start: bool = True, max_layers: int = 16, x_radius: float | None = None,
+def min_layers(problem: MPCProblem, *, warm_start: bool = True, max_layers: int = 16, x_radius: float | None = None,
                progress: Callable[[str], Any] | None = None, **options: Any) -> LayerSearch:
     """Fewest layers per sample whose loop is certified (doubling, then bisection).
 

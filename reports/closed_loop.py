@@ -2,11 +2,12 @@
 
 Run from the repository root::
 
-    MPLBACKEND=Agg OPENBLAS_NUM_THREADS=1 python reports/closed_loop.py [--suite DIR]
+    MPLBACKEND=Agg OPENBLAS_NUM_THREADS=1 python reports/closed_loop.py [--suite DIR] [--cache FILE]
 
-``--suite`` is the benchmark suite's directory (default ``examples/suite``;
-without it the seed ``examples/paper.toml`` and the input-bounded AFTI-16 of
-the tests are used).  Every number in the report is computed here: the
+``--suite`` is the benchmark suite's directory (default ``examples/suite``):
+the seed and every input-bounded problem but ``masses_long``.  ``--cache
+FILE`` keeps the computed results in a pickle: if FILE exists the report and
+figures are rewritten from it without recomputing.  Every number in the report is computed here: the
 certificates (:func:`lurie_cert.closed_loop.certify_closed_loop`, verified in
 numpy), the simulations of the actual network loop (``unroll`` + actuator clip
 + plant) and of the exact MPC loop (:func:`lurie_cert.simulate.simulate_mpc`
@@ -16,8 +17,8 @@ for single trajectories, :func:`lurie_cert.exact.solve_exact` batched).
 from __future__ import annotations
 
 import argparse
-import json
 import math
+import pickle
 import sys
 import time
 from pathlib import Path
@@ -31,6 +32,8 @@ from lurie_cert.closed_loop import certify_closed_loop, closed_loop  # noqa: E40
 from lurie_cert.errors import SolverFailure  # noqa: E402
 from lurie_cert.exact import solve_exact  # noqa: E402
 from lurie_cert.io import load_problem, read_table_file  # noqa: E402
+from lurie_cert.network import implicit_network  # noqa: E402
+from lurie_cert.spectral import optimal_scalar_gain  # noqa: E402
 
 FIG = ROOT / "reports" / "figures"
 OUT = ROOT / "reports" / "closed_loop.md"
@@ -40,30 +43,28 @@ CERT_LAYERS = {"seed": {"warm": (1, 2, 3, 4), "cold": (1, 2, 3, 4)},
                "double_integrator": {"warm": (1, 2, 3), "cold": (1, 2, 3, 4)},
                "afti16": {"warm": (1,), "cold": (1, 2)},
                "masses": {"warm": (), "cold": ()}}
+#: Why a problem's certificates were not run (measured on this machine, 2 cores shared).
+NOT_RUN = {"masses": ("the lifted SDP at J = 1 has 93 channels (90 units + 3 inputs; SCS above 60 "
+                      "channels) and its first regional solve did not finish in 10 minutes on this "
+                      "machine (2 shared cores), so no J was certified or refused here")}
 #: Layers per sample simulated for the convergence test.
 SIM_LAYERS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
 
 
 def problems(suite):
-    """(name, problem, state box) for the seed and the suite's input-bounded problems."""
+    """(name, problem, state box lo, hi, source) for the seed and the suite's input-bounded problems."""
+    if not Path(suite).is_dir():
+        raise SystemExit(f"{suite}: not a directory (the benchmark suite, examples/suite)")
     out = []
-    if suite is not None and Path(suite).is_dir():
-        for path in sorted(Path(suite).glob("*.toml")):
-            meta = read_table_file(path).get("meta", {})
-            if meta.get("kind") != "input-bounded" or meta.get("name") == "masses_long":
-                continue
-            out.append((meta["name"], load_problem(path), np.array(meta["state_box_lo"]),
-                        np.array(meta["state_box_hi"]), str(path.relative_to(ROOT) if path.is_relative_to(ROOT)
-                                                            else path)))
-        out.sort(key=lambda t: (t[0] != "seed", t[0]))
-        return out
-    seed = load_problem(ROOT / "examples" / "paper.toml")
-    sys.path.insert(0, str(ROOT / "tests"))
-    from test_closed_loop import afti16  # the tests' AFTI-16 (Q = C'C + 1e-3 I, R = 0.1 I)
-
-    return [("seed", seed, np.full(2, -200.0), np.full(2, 200.0), "examples/paper.toml"),
-            ("afti16", afti16(), np.array([-10, -0.5, -5, -10.0]), np.array([10, 0.5, 5, 10.0]),
-             "tests/test_closed_loop.py::afti16")]
+    for path in sorted(Path(suite).glob("*.toml")):
+        meta = read_table_file(path).get("meta", {})
+        if meta.get("kind") != "input-bounded" or meta.get("name") == "masses_long":
+            continue
+        src = path.resolve().relative_to(ROOT) if path.resolve().is_relative_to(ROOT) else path
+        out.append((meta["name"], load_problem(path), np.array(meta["state_box_lo"], float),
+                    np.array(meta["state_box_hi"], float), str(src)))
+    out.sort(key=lambda t: (t[0] != "seed", t[0]))
+    return out
 
 
 def sample_states(lo, hi, count, seed=0):
@@ -113,12 +114,25 @@ def decay(traj, k):
         return (nk / n0) ** (1.0 / k)
 
 
-def certify_scan(name, problem, log):
+def network_gain(problem):
+    """The unrolling gain of every network here: the fastest K = k I (closed form,
+    :func:`lurie_cert.spectral.optimal_scalar_gain`), and the spectral radius of D at K = 0.
+
+    K = 0 diverges as an iteration wherever D (merged, Jacobi) has an eigenvalue
+    below -1 (double integrator, AFTI-16), so a K = 0 network of J layers is no
+    approximation of the MPC there.
+    """
+    D = np.asarray(implicit_network(problem, formulation="merged", scaling="jacobi").D)
+    k, layer_rate = optimal_scalar_gain(D)
+    return float(k), float(layer_rate), float(max(abs(np.linalg.eigvals(D))))
+
+
+def certify_scan(name, problem, gain, log):
     rows = []
     for start in ("warm", "cold"):
         for J in CERT_LAYERS.get(name, {}).get(start, ()):
             t0 = time.perf_counter()
-            cert = certify_closed_loop(problem, layers_per_step=J, warm_start=start == "warm")
+            cert = certify_closed_loop(problem, layers_per_step=J, warm_start=start == "warm", gain=gain)
             secs = time.perf_counter() - t0
             rows.append({"start": start, "J": J, "cert": cert, "seconds": secs})
             log(f"{name} {start} J={J}: {cert.status} rate {cert.rate} "
@@ -126,12 +140,12 @@ def certify_scan(name, problem, log):
     return rows
 
 
-def convergence_scan(problem, X0, steps, mask, log, name):
+def convergence_scan(problem, gain, X0, steps, mask, log, name):
     """Fraction of the states (where the exact MPC converges) from which the J-layer loop converges."""
     res = {}
     for start in ("warm", "cold"):
         for J in SIM_LAYERS:
-            loop = closed_loop(problem, layers_per_step=J, warm_start=start == "warm")
+            loop = closed_loop(problem, layers_per_step=J, warm_start=start == "warm", gain=gain)
             XK = loop.simulate_many(X0[mask], steps)
             with np.errstate(invalid="ignore"):
                 ok = np.linalg.norm(XK, axis=1) <= 1e-3 * np.linalg.norm(X0[mask], axis=1)
@@ -159,8 +173,16 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", default=str(ROOT / "examples" / "suite"))
     ap.add_argument("--samples", type=int, default=48, help="random states per problem (plus box vertices)")
+    ap.add_argument("--cache", help="pickle of the computed results: read if it exists, else written")
     args = ap.parse_args(argv)
     FIG.mkdir(parents=True, exist_ok=True)
+    if args.cache and Path(args.cache).exists():
+        with open(args.cache, "rb") as fh:
+            results, seconds = pickle.load(fh)
+        print(f"results from {args.cache} (computed in {seconds / 60:.0f} min)")
+        figures(results)
+        write_report(results, seconds, args)
+        return
     log = lambda s: print(s, flush=True)  # noqa: E731
     started = time.perf_counter()
     probs = problems(args.suite)
@@ -168,7 +190,9 @@ def main(argv=None):
     for name, problem, lo, hi, src in probs:
         rho_a = float(max(abs(np.linalg.eigvals(problem.A))))
         X0 = sample_states(lo, hi, args.samples)
-        loop1 = closed_loop(problem, layers_per_step=1)
+        gain, layer_rate, rho_d0 = network_gain(problem)
+        log(f"{name}: K = {gain:.6g} I (spectral rate per layer {layer_rate:.6g}; rho(D) = {rho_d0:.6g} at K = 0)")
+        loop1 = closed_loop(problem, layers_per_step=1, gain=gain)
         rho_unc = float(max(abs(np.linalg.eigvals(problem.A + problem.B @ np.asarray(loop1.net.Yf)[:problem.m]))))
         # samples: long enough for the exact loop to shrink by 1e-4 at its rate at the origin
         steps = int(min(30000, max(60, math.ceil(math.log(1e-4) / math.log(max(rho_unc, 1e-3))))))
@@ -176,23 +200,29 @@ def main(argv=None):
         ex, failures = exact_loop(problem, X0, steps)
         with np.errstate(invalid="ignore"):
             ex_ok = np.linalg.norm(ex[-1], axis=1) <= 1e-3 * np.linalg.norm(X0, axis=1)
+            ex_grew = np.linalg.norm(ex[-1], axis=1) > 1e3 * np.linalg.norm(X0, axis=1)
         k_dec = min(30, steps)
         ex_decay = decay(ex, k_dec)
         log(f"{name}: rho(A) {rho_a:.6g}, unconstrained loop {rho_unc:.6g}, exact MPC converges from "
             f"{ex_ok.sum()}/{len(X0)} ({failures} exact-solver failures), {steps} samples "
             f"({time.perf_counter() - t0:.0f} s)")
-        conv = convergence_scan(problem, X0, steps, ex_ok, log, name)
-        certs = certify_scan(name, problem, log)
+        conv = convergence_scan(problem, gain, X0, steps, ex_ok, log, name)
+        certs = certify_scan(name, problem, gain, log)
         exact_cert = None
         if loop1.net.n_units <= 30:
             exact_cert = certify_closed_loop(problem, layers_per_step=None)
             log(f"{name} exact loop: {exact_cert.status} rate {exact_cert.rate}")
         results[name] = dict(problem=problem, src=src, lo=lo, hi=hi, rho_a=rho_a, rho_unc=rho_unc, X0=X0,
-                             steps=steps, ex=ex, ex_ok=ex_ok, ex_decay=ex_decay, k_dec=k_dec,
+                             steps=steps, ex_ok=ex_ok, ex_grew=ex_grew, ex_decay=ex_decay, k_dec=k_dec,
                              failures=failures, conv=conv, certs=certs, exact_cert=exact_cert,
+                             gain=gain, layer_rate=layer_rate, rho_d0=rho_d0,
                              units=loop1.net.n_units)
+    seconds = time.perf_counter() - started
+    if args.cache:
+        with open(args.cache, "wb") as fh:
+            pickle.dump((results, seconds), fh)
     figures(results)
-    write_report(results, probs, time.perf_counter() - started, args)
+    write_report(results, seconds, args)
 
 
 def figures(results):
@@ -205,11 +235,13 @@ def figures(results):
     if "seed" in results:
         r = results["seed"]
         fig, ax = plt.subplots(1, 2, figsize=(11, 4.2))
-        for start, mk in (("warm", "o-"), ("cold", "s--")):
+        for start, mk, col in (("warm", "o-", "C0"), ("cold", "s--", "C1")):
             rows = [c for c in r["certs"] if c["start"] == start and c["cert"].certified]
-            ax[0].plot([c["J"] for c in rows], [c["cert"].rate for c in rows], mk, label=f"certified, {start} start")
-            ax[0].plot([c["J"] for c in rows], [c["cert"].simulated_rate for c in rows], mk, alpha=0.4,
+            ax[0].plot([c["J"] for c in rows], [c["cert"].rate for c in rows], mk, color=col,
+                       label=f"certified, {start} start")
+            ax[0].plot([c["J"] for c in rows], [c["cert"].simulated_rate for c in rows], mk, color=col, alpha=0.35,
                        label=f"simulated worst (P-norm), {start}")
+        ax[0].set_xticks(sorted({c["J"] for c in r["certs"]}))
         ax[0].axhline(r["rho_a"], color="k", lw=0.8, ls=":", label=r"$\rho(A)$: every global rate with bounded inputs")
         if r["exact_cert"] is not None and r["exact_cert"].certified:
             ax[0].axhline(r["exact_cert"].rate, color="C3", lw=1, label="exact MPC loop, certified")
@@ -279,23 +311,48 @@ def figures(results):
     plt.close(fig)
 
 
-def write_report(results, probs, seconds, args):
+def _kind(cert):
+    """A certificate's scope, in words, for the tables."""
+    if not cert.certified:
+        return "not certified"
+    if cert.region is None:
+        return "global"
+    return f"regional: only ||x0||_2 <= {fmt(cert.region['x_radius'], 3)}, network cold at the first sample"
+
+
+def _inside(cert, X0):
+    """How many of the states X0 (network started at zero) the certificate covers."""
+    return int(sum(cert.contains(x) for x in X0))
+
+
+def write_report(results, seconds, args):
     L = []
     w = L.append
     w("# Closed-loop certificates: the plant under a J-layer network")
     w("")
-    w("Generated by `reports/closed_loop.py` (" + ("suite `" + str(Path(args.suite).name) + "`"
-      if any(not r['src'].startswith(('examples/paper', 'tests/')) for r in results.values()) else
-      "no suite directory: the seed and the tests' AFTI-16") + f"; {seconds / 60:.0f} min on this machine). "
-      "Every certificate below was verified in numpy (relative margin 1e-8) and checked against "
-      "simulations of the actual network loop: the network code (`unroll`), the first move clipped to "
-      "the input bounds, the plant. K = 0, Jacobi scaling, merged units, the `repeated` multiplier.")
+    w(f"Generated by `reports/closed_loop.py` (suite `{Path(args.suite).name}`, {args.samples} random states "
+      f"per problem plus up to 16 box vertices, seed 0; {seconds / 60:.0f} min on this machine). "
+      "The *network loop* is what a user deploys: at every sample the merged network (Jacobi "
+      "scaling, gain K = k I with the fastest scalar k of `lurie_cert.spectral.optimal_scalar_gain`, "
+      "given per problem) runs J layers, warm-started from the previous sample's last iterate or cold-started "
+      "from zero, its first move is clipped to the input bounds, and the plant steps "
+      "(`lurie_cert.closed_loop`, simulated with the network code `unroll`). Certificates use the "
+      "`repeated` multiplier; each was verified in numpy at the returned point (relative margin 1e-8) "
+      "and refused if any simulated trajectory of the network loop decayed slower than its rate.")
+    w("")
+    w("Two kinds of certificate. *Global*: ||xi_k||_P <= rate^k ||xi_0||_P for every initial plant "
+      "state and network state (xi = (x, w) warm, x cold). *Regional*: the same inequality only inside "
+      "the invariant ellipsoid xi' P xi <= 1; the tables give the radius r of the ball of plant states "
+      "||x0||_2 <= r that it contains when the network starts at zero. A regional rate says nothing "
+      "outside that ball. With bounded inputs a global rate can never be below rho(A), and an "
+      "open-loop unstable (or marginally stable) plant has none.")
     w("")
     w("Sources: " + ", ".join(f"{n} `{r['src']}`" for n, r in results.items()) + ".")
     w("")
     w("## Summary per problem")
     w("")
-    w("| problem | rho(A) | fewest certified J, warm | fewest certified J, cold | fewest J converging in simulation, warm / cold | exact MPC loop: rate at the origin / simulated decay (worst) / certified |")
+    w("| problem | rho(A) | fewest certified J, warm | fewest certified J, cold | fewest J converging in "
+      "simulation, warm / cold | exact MPC loop: rate at the origin / worst simulated decay / certificate |")
     w("|---|---|---|---|---|---|")
     for name, r in results.items():
         cells = []
@@ -303,72 +360,119 @@ def write_report(results, probs, seconds, args):
             rows = [c for c in r["certs"] if c["start"] == start]
             good = [c for c in rows if c["cert"].certified]
             if not rows:
-                cells.append("not run")
+                cells.append("not run (below)")
             elif not good:
                 cells.append(f"none of J = {', '.join(str(c['J']) for c in rows)}")
             else:
                 c = good[0]
-                cert = c["cert"]
-                kind = (f"regional, ball ||x0|| <= {fmt(cert.region['x_radius'], 3)}" if cert.region else "global")
-                cells.append(f"{c['J']}: rate {fmt(cert.rate, 6)} ({kind})")
+                cells.append(f"{c['J']}: rate {fmt(c['cert'].rate, 6)} ({_kind(c['cert'])})")
         fw, fc = fewest(r["conv"], "warm"), fewest(r["conv"], "cold")
         ec = r["exact_cert"]
-        ec_txt = "-" if ec is None else (f"{fmt(ec.rate, 5)} ({'regional' if ec.region else 'global'})"
-                                          if ec.certified else "not certified")
+        ec_txt = "not run (over 30 units)" if ec is None else (f"{fmt(ec.rate, 5)} ({_kind(ec)})" if ec.certified
+                                                               else "not certified")
         dec = r["ex_decay"][r["ex_ok"]]
-        w(f"| {name} | {fmt(r['rho_a'], 5)} | {cells[0]} | {cells[1]} | {fw or '> 64'} / {fc or '> 64'} | "
-          f"{fmt(r['rho_unc'], 5)} / {fmt(float(np.nanmax(dec)) if dec.size else None, 4)} / {ec_txt} |")
+        w(f"| {name} | {fmt(r['rho_a'], 5)} | {cells[0]} | {cells[1]} | {fw or '> 64'} / {fc or '> 64'} "
+          f"(over {int(r['ex_ok'].sum())} states) | {fmt(r['rho_unc'], 5)} / "
+          f"{fmt(float(np.nanmax(dec)) if dec.size else None, 4)} / {ec_txt} |")
     w("")
-    w("*fewest certified J*: the smallest J of the scan below with a verified certificate (J = 1 is the "
-      "smallest there is). *fewest J converging*: the smallest J of "
-      f"{', '.join(map(str, SIM_LAYERS))} from which the loop, network started at zero, reaches "
-      "||x_K|| <= 1e-3 ||x_0|| from every sampled state of the problem's box from which the exact MPC "
-      "loop does (box vertices and random states, seed 0), and does so for every larger J of that list. "
-      "*exact MPC loop*: its spectral radius at the origin (no constraint active), the worst "
-      "per-sample decay (||x_30|| / ||x_0||)^(1/30) over the same states, and its certificate "
-      "(`layers_per_step=None`: the fixed point as an implicit channel, lem:imp_NN).")
+    w("*fewest certified J*: the smallest J of the scan in the problem's section with a verified "
+      "certificate (J = 1 is the smallest there is), with its rate per sample and its scope. "
+      "*fewest J converging*: the smallest J of "
+      f"{', '.join(map(str, SIM_LAYERS))} at which the network loop, network started at zero, reaches "
+      "||x_K|| <= 1e-3 ||x_0|| within the problem's K samples from *every* sampled state of its box "
+      "from which the exact MPC loop does (their number is given), and does so at every larger J of that "
+      "list; it is measured, not certified. *exact MPC loop*: the spectral radius at the origin of "
+      "A + B Y_f, Y_f the unconstrained MPC law (no constraint active), the worst per-sample decay "
+      "(||x_30|| / ||x_0||)^(1/30) of its simulations from those same states, and its certificate "
+      "(`layers_per_step=None`: the network's fixed point as one implicit channel, lem:imp_NN).")
+    w("")
+    w("## Scope of the regional claims")
+    w("")
+    any_regional = False
+    for name, r in results.items():
+        regional = [c for c in r["certs"] if c["cert"].certified and c["cert"].region is not None]
+        if r["exact_cert"] is not None and r["exact_cert"].certified and r["exact_cert"].region is not None:
+            regional.append({"start": "exact", "J": None, "cert": r["exact_cert"]})
+        for c in regional:
+            any_regional = True
+            cert = c["cert"]
+            what = "the exact MPC loop" if c["J"] is None else f"J = {c['J']}, {c['start']} start"
+            w(f"- {name}, {what}: rate {fmt(cert.rate, 6)} per sample only inside its ellipsoid, which "
+              f"contains the ball ||x0||_2 <= {fmt(cert.region['x_radius'], 3)} (network cold at the first "
+              f"sample); it covers {_inside(cert, r['X0'])} of the {len(r['X0'])} sampled states of the box "
+              f"[{', '.join(f'{a:g}..{b:g}' for a, b in zip(r['lo'], r['hi']))}]. The loop's rate at the "
+              f"origin is {fmt(cert.lower_bound, 6)}: no rate near the origin can be faster.")
+    if not any_regional:
+        w("No certificate in this report is regional.")
     w("")
     for name, r in results.items():
         w(f"## {name}")
         w("")
-        ok = r["ex_ok"]
-        w(f"rho(A) = {fmt(r['rho_a'], 6)}; {r['units']} units; the exact MPC loop converges from "
-          f"{int(ok.sum())} of {ok.size} sampled states of the box "
-          f"[{', '.join(f'{a:g}..{b:g}' for a, b in zip(r['lo'], r['hi']))}] within {r['steps']} samples"
+        ok, grew = r["ex_ok"], r["ex_grew"]
+        w(f"Network: K = {r['gain']:.6g} I, spectral rate {fmt(r['layer_rate'], 6)} per layer towards the MPC "
+          f"(at K = 0, rho(D) = {fmt(r['rho_d0'], 5)}"
+          + (": the K = 0 iteration diverges" if r["rho_d0"] > 1 else "") + ").")
+        w("")
+        w(f"rho(A) = {fmt(r['rho_a'], 6)}; {r['units']} units. The exact MPC loop converges "
+          f"(||x_K|| <= 1e-3 ||x_0||, K = {r['steps']} samples) from {int(ok.sum())} of {ok.size} sampled states "
+          f"of the box [{', '.join(f'{a:g}..{b:g}' for a, b in zip(r['lo'], r['hi']))}]"
+          + (f"; from {int(grew.sum())} its state grows by more than 1e3" if grew.any() else "")
           + (f" ({r['failures']} states dropped: `solve_exact` failed)" if r["failures"] else "") + ".")
         w("")
-        w("| start | J | certified | rate | region | lower bound | simulated worst decay (P-norm) | time |")
-        w("|---|---|---|---|---|---|---|---|")
-        for c in r["certs"]:
-            cert = c["cert"]
-            region = "-"
-            if cert.certified:
-                region = ("global" if cert.region is None else
-                          f"ellipsoid, theta {cert.region['theta']:g}, ball ||x0|| <= {fmt(cert.region['x_radius'], 3)}")
-            w(f"| {c['start']} | {c['J']} | {'yes' if cert.certified else 'no'} | {fmt(cert.rate, 6)} | {region} | "
-              f"{fmt(cert.lower_bound, 5)} | {fmt(cert.simulated_rate, 5)} | {c['seconds']:.0f} s |")
-        reasons = {c["cert"].reason or "; ".join(c["cert"].notes[:1]) for c in r["certs"]}
-        reasons = [x for x in reasons if x]
-        if reasons:
+        if name in NOT_RUN:
+            w(f"Certificates not run: {NOT_RUN[name]}.")
             w("")
-            for x in sorted(reasons):
-                w(f"- {x}")
-        w("")
-        w("Converged fraction of the sampled states, network started at zero (warm / cold): "
-          + ", ".join(f"J = {J}: {r['conv'][('warm', J)]:.2f} / {r['conv'][('cold', J)]:.2f}" for J in SIM_LAYERS) + ".")
+        if r["certs"]:
+            w("| start | J | certified | rate | scope | lower bound | simulated worst decay (P-norm) | time |")
+            w("|---|---|---|---|---|---|---|---|")
+            for c in r["certs"]:
+                cert = c["cert"]
+                w(f"| {c['start']} | {c['J']} | {'yes' if cert.certified else 'no'} | {fmt(cert.rate, 6)} | "
+                  f"{_kind(cert)} | {fmt(cert.lower_bound, 5)} | {fmt(cert.simulated_rate, 5)} | "
+                  f"{c['seconds']:.0f} s |")
+            w("")
+            w("*lower bound*: global certificates, the largest of rho(A) (inputs bounded) and the spectral "
+              "radius of the lifted loop over linear gains in the multiplier's class; regional ones, the "
+              "loop's spectral radius at the origin. *simulated worst decay*: the slowest "
+              "(||xi_k||_P / ||xi_0||_P)^(1/k) over 24 simulated trajectories of the network loop in the "
+              "certificate's norm, from random lifted states at 0.1 to 100 times the size where a unit "
+              "leaves its dead zone (global) or inside the ellipsoid, half near its boundary (regional); "
+              "it can never exceed the rate.")
+            reasons = sorted({c["cert"].reason or "; ".join(c["cert"].notes[:1]) for c in r["certs"]} - {""})
+            if reasons:
+                w("")
+                for x in reasons:
+                    w(f"- {x}")
+            w("")
+        if r["exact_cert"] is not None:
+            ec = r["exact_cert"]
+            w(f"Exact MPC loop: {'certified, rate ' + fmt(ec.rate, 6) + ' (' + _kind(ec) + ')' if ec.certified else 'not certified: ' + str(ec.reason)}"
+              f"; simulated worst decay in its norm {fmt(ec.simulated_rate, 5)}.")
+            w("")
+        w("Converged fraction of those states, network started at zero (warm / cold): "
+          + ", ".join(f"J = {J}: {r['conv'][('warm', J)]:.2f} / {r['conv'][('cold', J)]:.2f}" for J in SIM_LAYERS)
+          + ".")
         w("")
     w("## Figures")
     w("")
-    for fig, cap in (("closed_loop_seed.png", "Seed. Left: certified global rate per sample against J, beside "
-                      "rho(A) (a lower bound for every loop with bounded inputs), the exact MPC loop's "
-                      "certified rate and its rate at the origin, and the slowest simulated per-sample decay "
-                      "in the certificate's norm. Right: J = 1 warm-started loops from states of the box and "
-                      "ten times it against the certified bound."),
-                     ("closed_loop_afti16.png", "AFTI-16, one layer per sample, cold start: the certified "
-                      "invariant ellipsoid (slice x1 = x3 = 0) against the states from which the loop "
-                      "converges in simulation."),
-                     ("closed_loop_convergence.png", "Fraction of sampled states from which the network loop "
-                      "converges, against layers per sample.")):
+    for fig, cap in (("closed_loop_seed.png",
+                      "Seed (examples/suite/seed.toml). Left: the certified global rate per sample against J "
+                      "for the warm- and cold-started network loops, with the slowest simulated decay in each "
+                      "certificate's norm (the 24 trajectories of the table), rho(A) (below which no global "
+                      "rate with bounded inputs can go), the exact MPC loop's certified rate and its spectral "
+                      "radius at the origin. Right: 12 simulated J = 1 warm-started loops, from random states "
+                      "of the box [-200, 200]^2 and ten times it (every third), ||xi_k||_P / ||xi_0||_P against "
+                      "the certified bound rate^k."),
+                     ("closed_loop_afti16.png",
+                      "AFTI-16, one layer per sample, cold start, in the plane of attack angle x2 and pitch "
+                      "angle x4 (x1 = x3 = 0): the slice of the certified invariant ellipsoid (the only "
+                      "states where its rate is claimed), and a 41 x 41 grid of states coloured by whether "
+                      "the simulated network loop reaches 1e-3 of its start within the report's K samples. "
+                      "Converging states outside the ellipsoid are measured, not certified."),
+                     ("closed_loop_convergence.png",
+                      "Every problem: the fraction of the sampled box states (those from which the exact MPC "
+                      "loop converges) from which the network loop converges, against layers per sample, "
+                      "warm and cold; measured, not certified.")):
         if (FIG / fig).exists():
             w(f"![{fig}](figures/{fig})")
             w("")

@@ -45,8 +45,9 @@ CERT_LAYERS = {"seed": {"warm": (1, 2, 3, 4), "cold": (1, 2, 3, 4)},
                "masses": {"warm": (), "cold": ()}}
 #: Why a problem's certificates were not run (measured on this machine, 2 cores shared).
 NOT_RUN = {"masses": ("the lifted SDP at J = 1 has 93 channels (90 units + 3 inputs; SCS above 60 "
-                      "channels) and its first regional solve did not finish in 10 minutes on this "
-                      "machine (2 shared cores), so no J was certified or refused here")}
+                      "channels); in a trial run at K = 0 (the same SDP size) its first regional solve "
+                      "did not finish in 10 minutes on this machine (2 shared cores) and was stopped, so "
+                      "no J was certified or refused here")}
 #: Layers per sample simulated for the convergence test.
 SIM_LAYERS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64)
 
@@ -283,29 +284,37 @@ def figures(results):
             loop = cert.loop
             XK = loop.simulate_many(G, r["steps"])
             with np.errstate(invalid="ignore"):
-                ok = np.linalg.norm(XK, axis=1) <= 1e-3 * np.maximum(np.linalg.norm(G, axis=1), 1e-12)
-            fig, ax = plt.subplots(figsize=(6, 5))
-            ax.scatter(G[ok, 1], G[ok, 3], s=6, c="C2", label="J = 1 cold loop converges")
-            ax.scatter(G[~ok, 1], G[~ok, 3], s=6, c="C3", label="does not converge")
+                nk, n0 = np.linalg.norm(XK, axis=1), np.maximum(np.linalg.norm(G, axis=1), 1e-12)
+                ok = nk <= 1e-3 * n0
+                down = ~ok & (nk < n0)
+            bad = ~ok & ~down
+            fig, ax = plt.subplots(figsize=(6.4, 5.2))
+            ax.scatter(G[ok, 1], G[ok, 3], s=6, c="C2", label=f"reaches 1e-3 ||x0|| in {r['steps']} samples")
+            ax.scatter(G[down, 1], G[down, 3], s=6, c="C1", label="smaller than ||x0||, not 1e-3")
+            ax.scatter(G[bad, 1], G[bad, 3], s=6, c="C3", label="not smaller than ||x0|| (diverges)")
             ax.plot(ell[0], ell[1], "k", lw=2, label=f"certified region (rate {cert.rate:.5f})")
             ax.set_xlabel("attack angle x2 [deg]")
             ax.set_ylabel("pitch angle x4 [deg]")
-            ax.set_title("AFTI-16, 1 layer per sample (slice x1 = x3 = 0)")
-            ax.legend(fontsize=8, loc="upper right")
+            ax.set_title("AFTI-16, J = 1 cold-started network loop (slice x1 = x3 = 0)", fontsize=10)
+            ax.legend(fontsize=7, loc="upper left", framealpha=0.9)
             fig.tight_layout()
             fig.savefig(FIG / "closed_loop_afti16.png", dpi=120)
             plt.close(fig)
 
-    # 3. simulated convergence against layers per sample
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for i, (name, r) in enumerate(results.items()):
-        for start, ls in (("warm", "-"), ("cold", "--")):
+    # 3. simulated convergence against layers per sample, one panel per problem
+    names = list(results)
+    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3.4), sharey=True, squeeze=False)
+    for ax, name in zip(axes[0], names):
+        r = results[name]
+        for start, ls, col in (("warm", "-", "C0"), ("cold", "--", "C1")):
             ax.semilogx(SIM_LAYERS, [r["conv"][(start, J)] for J in SIM_LAYERS], ls, marker="o", ms=3,
-                        color=f"C{i}", label=f"{name}, {start}")
-    ax.set_xlabel("layers per sample J")
-    ax.set_ylabel("fraction of sampled states that converge")
-    ax.set_title("network loops (states where the exact MPC loop converges)")
-    ax.legend(fontsize=7)
+                        color=col, label=f"{start} start")
+        ax.set_title(f"{name} ({int(r['ex_ok'].sum())} states)", fontsize=9)
+        ax.set_xlabel("layers per sample J")
+        ax.set_ylim(-0.03, 1.03)
+    axes[0][0].set_ylabel("fraction that converges")
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle("network loops from the sampled box states where the exact MPC loop converges", fontsize=10)
     fig.tight_layout()
     fig.savefig(FIG / "closed_loop_convergence.png", dpi=120)
     plt.close(fig)
@@ -317,6 +326,8 @@ def _kind(cert):
         return "not certified"
     if cert.region is None:
         return "global"
+    if cert.layers_per_step is None:  # the exact MPC loop: no network state
+        return f"regional: only ||x0||_2 <= {fmt(cert.region['x_radius'], 3)}"
     return f"regional: only ||x0||_2 <= {fmt(cert.region['x_radius'], 3)}, network cold at the first sample"
 
 
@@ -383,7 +394,8 @@ def write_report(results, seconds, args):
       "from which the exact MPC loop does (their number is given), and does so at every larger J of that "
       "list; it is measured, not certified. *exact MPC loop*: the spectral radius at the origin of "
       "A + B Y_f, Y_f the unconstrained MPC law (no constraint active), the worst per-sample decay "
-      "(||x_30|| / ||x_0||)^(1/30) of its simulations from those same states, and its certificate "
+      "(||x_30|| / ||x_0||)^(1/30) of its simulations from those same states (above 1: the 2-norm grows "
+      "over the first 30 samples while the input saturates), and its certificate "
       "(`layers_per_step=None`: the network's fixed point as one implicit channel, lem:imp_NN).")
     w("")
     w("## Scope of the regional claims")
@@ -417,6 +429,9 @@ def write_report(results, seconds, args):
           f"(||x_K|| <= 1e-3 ||x_0||, K = {r['steps']} samples) from {int(ok.sum())} of {ok.size} sampled states "
           f"of the box [{', '.join(f'{a:g}..{b:g}' for a, b in zip(r['lo'], r['hi']))}]"
           + (f"; from {int(grew.sum())} its state grows by more than 1e3" if grew.any() else "")
+          + (f"; from {int((~ok & ~grew).sum())} it neither reaches 1e-3 nor grows by 1e3 within those "
+             f"samples (slow, not shown divergent: its rate at the origin is {fmt(r['rho_unc'], 5)})"
+             if (~ok & ~grew).any() else "")
           + (f" ({r['failures']} states dropped: `solve_exact` failed)" if r["failures"] else "") + ".")
         w("")
         if name in NOT_RUN:
@@ -438,11 +453,14 @@ def write_report(results, seconds, args):
               "certificate's norm, from random lifted states at 0.1 to 100 times the size where a unit "
               "leaves its dead zone (global) or inside the ellipsoid, half near its boundary (regional); "
               "it can never exceed the rate.")
-            reasons = sorted({c["cert"].reason or "; ".join(c["cert"].notes[:1]) for c in r["certs"]} - {""})
+            reasons = [(c, c["cert"].reason or "; ".join(c["cert"].notes[:1])) for c in r["certs"]]
+            reasons = [(c, x) for c, x in reasons if x]
             if reasons:
                 w("")
-                for x in reasons:
-                    w(f"- {x}")
+                w("Reasons and notes:")
+                w("")
+                for c, x in reasons:
+                    w(f"- {c['start']} J = {c['J']} ({'certified' if c['cert'].certified else 'not certified'}): {x}")
             w("")
         if r["exact_cert"] is not None:
             ec = r["exact_cert"]
@@ -464,14 +482,17 @@ def write_report(results, seconds, args):
                       "of the box [-200, 200]^2 and ten times it (every third), ||xi_k||_P / ||xi_0||_P against "
                       "the certified bound rate^k."),
                      ("closed_loop_afti16.png",
-                      "AFTI-16, one layer per sample, cold start, in the plane of attack angle x2 and pitch "
-                      "angle x4 (x1 = x3 = 0): the slice of the certified invariant ellipsoid (the only "
-                      "states where its rate is claimed), and a 41 x 41 grid of states coloured by whether "
-                      "the simulated network loop reaches 1e-3 of its start within the report's K samples. "
-                      "Converging states outside the ellipsoid are measured, not certified."),
+                      "AFTI-16 (examples/suite/afti16.toml), the J = 1 cold-started network loop of the table, "
+                      "in the plane of attack angle x2 and pitch angle x4 (x1 = x3 = 0): the slice of its "
+                      "certified invariant ellipsoid (the only states where its rate is claimed) and a 41 x 41 "
+                      "grid of states coloured by what the simulated loop does within the report's K samples: "
+                      "reaches 1e-3 of its start, ends smaller than its start, or not. At the certified rate "
+                      "0.9999 per sample the P-norm need only shrink by about 10 in those samples, so states "
+                      "of the ellipsoid may be orange; colours outside it are measured, not certified."),
                      ("closed_loop_convergence.png",
-                      "Every problem: the fraction of the sampled box states (those from which the exact MPC "
-                      "loop converges) from which the network loop converges, against layers per sample, "
+                      "One panel per problem: the fraction of the sampled box states (those from which the "
+                      "exact MPC loop converges; their number in the title) from which the network loop "
+                      "reaches 1e-3 of its start within the problem's K samples, against layers per sample, "
                       "warm and cold; measured, not certified.")):
         if (FIG / fig).exists():
             w(f"![{fig}](figures/{fig})")

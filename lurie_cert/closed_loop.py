@@ -1133,6 +1133,17 @@ def certify_closed_loop(problem: MPCProblem, *, layers_per_step: int | None, war
     lb_vertex = _class_lower_bound(loop, multiplier)
     bounded_all = loop.saturate and loop.bounded_inputs.size == loop.problem.m
     lower = max(lb_vertex, rho_a if bounded_all else 0.0)
+    if not loop.exact:
+        # With every unit active the layer map is v -> (K + (I - K) D) v + ...: if that is not a
+        # contraction the iteration diverges there, and J layers are no approximation of the MPC
+        # (the certificate is still about this network's loop).
+        p = loop.net.n_units
+        K = np.asarray(loop.gain)
+        rho_layer = _spectral_radius(K + (np.eye(p) - K) @ np.asarray(loop.net.D))
+        if rho_layer >= 1.0:
+            notes.append(f"the network's layer map with every unit active has spectral radius "
+                         f"{rho_layer:.6g} >= 1 at this gain: its iteration diverges there, so J layers do "
+                         f"not approximate the MPC (try --gain with lurie_cert.spectral.optimal_scalar_gain)")
 
     global_reason = None
     if bounded_all and rho_a >= 1.0:

@@ -405,3 +405,11 @@ def test_results_are_frozen_and_serialise(seed_cert):
     data = json.loads(json.dumps(seed_cert.to_json(), allow_nan=False))
     assert KEYS <= set(data) and data["rate"] == seed_cert.rate
     assert isinstance(seed_cert.summary(), str)
+
+
+def test_a_divergent_layer_map_is_noted(afti_cert):
+    """AFTI-16 at K = 0: D (merged, Jacobi) has an eigenvalue below -1, said beside the certificate."""
+    D = np.asarray(afti_cert.loop.net.D)
+    assert max(abs(np.linalg.eigvals(D))) > 1.5
+    assert any("iteration diverges" in n for n in afti_cert.notes)
+    assert "iteration diverges" in afti_cert.summary()

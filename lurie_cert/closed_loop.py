@@ -921,7 +921,8 @@ class ClosedLoopCertificate:
             lines.append(f"CERTIFIED ({kind}): {what}: rate {self.rate:.6g} per sample "
                          f"({self.multiplier} multiplier)")
             if self.region is None:
-                lines.append(f"  ||xi_k||_P <= {self.rate:.6g}^k ||xi_0||_P for every initial state; "
+                c = "" if self.bound_constant == 1.0 else f"{self.bound_constant:.4g} "
+                lines.append(f"  ||xi_k||_P <= {c}{self.rate:.6g}^k ||xi_0||_P for every initial state; "
                              f"lower bound {self.lower_bound:.6g}")
             else:
                 lines.append("  " + self.region["description"])

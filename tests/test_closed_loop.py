@@ -413,3 +413,16 @@ def test_a_divergent_layer_map_is_noted(afti_cert):
     assert max(abs(np.linalg.eigvals(D))) > 1.5
     assert any("iteration diverges" in n for n in afti_cert.notes)
     assert "iteration diverges" in afti_cert.summary()
+
+
+def test_zames_falb_bound_carries_its_constant(seed):
+    """Zames-Falb: ||xi_k||_P <= c rate^k ||xi_0||_P with the filter's c >= 1, in the summary and in
+    the simulations (through lurie_cert.certify.certify_rate on the lifted system)."""
+    c = certify_closed_loop(seed, layers_per_step=1, warm_start=False, multiplier="zames-falb")
+    assert c.certified and c.region is None and c.bound_constant >= 1.0
+    assert c.simulated_rate <= c.rate
+    if c.bound_constant != 1.0:
+        assert f"{c.bound_constant:.4g} {c.rate:.6g}^k" in c.summary()
+    rng = np.random.default_rng(2)
+    for x0 in 200 * rng.standard_normal((4, 2)):
+        assert _decay_ok(c, c.loop.simulate(x0, 60))

@@ -24,6 +24,7 @@ _LAZY = {
     "PWALaw": "pwa", "pwa_from_samples": "pwa", "pwa_from_mpc": "pwa", "pwa_from_network": "pwa",
     "Verification": "verify", "verify_file": "verify", "verify_certificate": "verify",
     "GainFile": "gainfile", "load_gain": "gainfile", "save_gain": "gainfile", "qp_fingerprint": "gainfile",
+    "ClosedLoop": "closed_loop", "ClosedLoopCertificate": "closed_loop", "certify_closed_loop": "closed_loop",
 }
 
 

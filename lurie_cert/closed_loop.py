@@ -889,8 +889,8 @@ class ClosedLoopCertificate:
 
     @property
     def status(self) -> str:
-        """``"certified"`` or ``"not certified"``."""
-        return "certified" if self.certified else "not certified"
+        """``"certified"`` or ``"not_certified"`` (the CLI's status words)."""
+        return "certified" if self.certified else "not_certified"
 
     @property
     def regional(self) -> bool:
@@ -1464,7 +1464,7 @@ class LayerSearch:
         if self.certificate is not None:
             out = self.certificate.to_json()
         else:
-            out = {"status": "not certified", "certified": False, "rate": None, "layers_per_step": None,
+            out = {"status": "not_certified", "certified": False, "rate": None, "layers_per_step": None,
                    "warm_start": self.warm_start, "region": None, "lower_bound": None, "reason": self.reason}
         out["search"] = {"method": self.METHOD, "max_layers": self.max_layers, "x_radius": self.x_radius,
                          "tried": [{"layers_per_step": j, "certified": ok} for j, ok in self.tried]}

@@ -180,7 +180,7 @@ def test_min_layers_reports_the_failure(make_problem):
     search = min_layers(make_problem(3, 2, 1, 4, state_bounds=True), max_layers=3)
     assert not search.certified and search.certificate is None and search.layers_per_step is None
     assert [j for j, _ in search.tried] == [1, 2, 3] and not any(ok for _, ok in search.tried)
-    assert "up to 3" in search.reason and search.to_json()["status"] == "not certified"
+    assert "up to 3" in search.reason and search.to_json()["status"] == "not_certified"
 
 
 # --------------------------------------------------------------------------
@@ -309,7 +309,7 @@ def test_cli_refusal_is_exit_1_with_the_reason(capsys, extra):
     assert code == 1, err
     data = json.loads(out)
     assert KEYS <= set(data)
-    assert data["status"] == "not certified" and data["certified"] is False and data["rate"] is None
+    assert data["status"] == "not_certified" and data["certified"] is False and data["rate"] is None
     assert data["region"] is None and data["reason"]
     if "--min-layers" in extra:
         assert data["layers_per_step"] is None and "up to 2" in data["reason"]

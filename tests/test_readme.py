@@ -13,7 +13,7 @@ be rewritten freely under this convention:
   gets) is run, and ``> FILE`` writes its stdout to FILE.  Everything else
   (``python3 -m venv``, ``pip install``, ``openssl``, ``pytest``) is not.
 * The commands run in README order in one temporary directory that holds a
-  copy of ``examples/``, so a file one command writes (``--out K.npz``) is
+  copy of ``examples/`` (with ``examples/suite/``), so a file one command writes (``--out K.npz``) is
   the file a later command reads.  ``lurie-cert`` is the one next to the
   current interpreter (its venv's ``bin`` goes first on ``PATH``), with one
   BLAS thread and ``LURIE_CERT_QUICK=1`` (``lurie-cert example paper`` then
@@ -283,7 +283,7 @@ PARAMS = [pytest.param(c, id=f"README:{c['line']}:{' '.join(c['argv'][:2])}",
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
     d = tmp_path_factory.mktemp("readme")
-    shutil.copytree(ROOT / "examples", d / "examples", ignore=shutil.ignore_patterns("suite"))
+    shutil.copytree(ROOT / "examples", d / "examples")  # the suite's problem files too (172 kB)
     return d
 
 

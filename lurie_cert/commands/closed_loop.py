@@ -5,6 +5,8 @@ from ..io import load_problem
 from . import Outcome
 from ._common import add_json, gain_option, gain_value, progress_printer
 
+__all__ = ["register", "run"]
+
 
 def register(sub):
     p = sub.add_parser(

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+from hypothesis import HealthCheck, example, given, settings, strategies as st
 
 from _lurie_helpers import random_lurie_data, random_mpc_D
 from lurie_cert import kyp
@@ -108,6 +108,7 @@ def test_riccati_zames_falb_is_sound_and_never_worse_than_its_circle(seed):
 
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 10_000))
+@example(seed=465)
 def test_riccati_certificate_bounds_every_simulated_trajectory(seed):
     s, rng = _random_system(seed)
     c = certify_rate(s, solver="riccati")
@@ -115,8 +116,12 @@ def test_riccati_certificate_bounds_every_simulated_trajectory(seed):
         assert c.reason and c.rate is None
         return
     assert c.incremental and c.lower_bound <= c.rate
-    assert simulated_worst_rate(s, n_trials=8, n_steps=60, seed=seed) <= c.rate + 1e-9
     P, rho = np.asarray(c.lyapunov), c.rate
+    # the simulated figure is Euclidean, (|x_60| / |x_30|)^(1/30): the certificate bounds it by
+    # rho * cond(P)^(1/60) (|x|_2 and |x|_P differ by sqrt(cond P)); seed 465 has cond(P) = 57,
+    # simulated 0.42744 against rho = 0.42518, every one-step P-norm ratio below rho
+    ev = np.linalg.eigvalsh(P)
+    assert simulated_worst_rate(s, n_trials=8, n_steps=60, seed=seed) <= rho * (ev[-1] / ev[0]) ** (1 / 60) + 1e-9
     for _ in range(3):
         phi = random_slope_nonlinearity(s.n_channels, s.slope, rng=rng, scale=rng.uniform(0.1, 3))
         xa = s.simulate(rng.normal(size=s.n_states) * 3, phi, 30)

@@ -265,13 +265,7 @@ def _inputs(argv):
 
 
 #: README commands that fail today (text without the comment -> why); strict xfail, see the docstring.
-KNOWN_ISSUES = {
-    "lurie-cert verify NET.npz --public-key KEY.pub.pem --json":
-        "the README verifies a signature on NET.npz before any command signs it (build --sign comes later)",
-    "lurie-cert recover --model MODEL.toml --network MLP.onnx --state-box=-200:200,-200:200 --json":
-        "a fitted MLP is not an MPC law: with the noise estimated, recover reports 'not reproduced' (exit 1); "
-        "the README should say so ('# exits 1') or give --noise",
-}
+KNOWN_ISSUES: dict[str, str] = {}
 
 COMMANDS = parse_commands(README.read_text(encoding="utf-8"))
 PARAMS = [pytest.param(c, id=f"README:{c['line']}:{' '.join(c['argv'][:2])}",

@@ -1758,8 +1758,9 @@ def main(argv=None):
                                "uptime": " / ".join(x["started"]["uptime"] for x in runs)},
                    "finished": {**run["finished"], "uptime": " / ".join(x["finished"]["uptime"] for x in runs)},
                    "cmdline": " and ".join(f"`{x['cmdline']}`" for x in runs).strip("`"),
-                   "runs": [{"cmdline": x["cmdline"], "problems": [r["name"] for r in x["rows"]],
-                             "minutes": (x["finished"]["t"] - x["started"]["t"]) / 60} for x in runs]}
+                   "runs": [y for x in runs for y in (x["runs"] if x.get("runs") else  # a merged run: its runs
+                             [{"cmdline": x["cmdline"], "problems": [r["name"] for r in x["rows"]],
+                               "minutes": (x["finished"]["t"] - x["started"]["t"]) / 60}])]}
             (args.out / "benchmarks.json").write_text(json.dumps(slim(run), indent=1, default=str))  # merged
         render(args.out, run)
         return 0

@@ -187,6 +187,16 @@ class ActiveSetCache:
         self._law_net = pol.net
         self._c_tables = None
 
+    def _tries(self, keys, found):
+        """``(set, rows)`` in bucket order: column c of every bucket's list, for the states not yet
+        ``found`` when the column starts (the caller marks them between yields)."""
+        b = np.array([self._bucket.get(k.tobytes(), -1) for k in np.atleast_2d(keys)], dtype=np.int64)
+        for c in range(self.lists.shape[1]):
+            cand = np.where(b >= 0, self.lists[np.maximum(b, 0), c], -1)
+            todo = np.flatnonzero(~found & (cand >= 0))
+            for j in np.unique(cand[todo]):
+                yield j, todo[cand[todo] == j]
+
     def certify_laws(self, pol, X, keys, tol) -> tuple:
         """``(U, bound, σ, found)``: the first cached set, in bucket order, whose law certificate holds.
 
@@ -208,38 +218,33 @@ class ActiveSetCache:
         Xa = np.c_[X, np.ones(s)]
         xn = np.linalg.norm(X, axis=1) * (1 + 1e-12)
         xi = np.abs(X).max(axis=1, initial=0.0)
-        b = np.array([self._bucket.get(k.tobytes(), -1) for k in np.atleast_2d(keys)], dtype=np.int64)
-        for c in range(self.lists.shape[1]):
-            cand = np.where(b >= 0, self.lists[np.maximum(b, 0), c], -1)
-            todo = np.flatnonzero(~found & (cand >= 0))
-            for j in np.unique(cand[todo]):
-                rows = todo[cand[todo] == j]
-                L = self.laws[j]
-                a_s, b_s, a_u, b_u = L["consts"]
-                if not np.isfinite(a_s):
-                    continue
-                e_sig = a_s * xn[rows] + b_s
-                e_u = a_u * xn[rows] + b_u
-                xr = xi[rows][:, None]
-                sg = Xa[rows] @ L["E"].T
-                ok = np.all(L["sign"] * sg - (L["act"][:, 0] * xr + L["act"][:, 1]) > e_sig[:, None], axis=1)
-                sl = Xa[rows] @ L["slack"].T
-                ok &= np.all(sl - (L["slack_err"][:, 0] * xr + L["slack_err"][:, 1])
-                             > e_u[:, None] * L["slack_err"][:, 2], axis=1)
-                uf = Xa[rows] @ L["first"].T
-                dmax = np.max(L["first_err"][:, 0] * xr + L["first_err"][:, 1], axis=1, initial=0.0)
-                bb = (e_u * pol.h_first + dmax) * (1 + 1e-12)
-                ok &= bb <= tol
-                r = rows[ok]
-                if r.size == 0:
-                    continue
-                U[r] = Xa[r] @ L["U"].T
-                U[r, :pol.m] = np.clip(uf[ok], pol.first_lo, pol.first_hi)
-                A = np.flatnonzero(self.sets[j])
-                if A.size:
-                    sigma[np.ix_(r, A)] = sg[ok]
-                bound[r] = bb[ok]
-                found[r] = True
+        for j, rows in self._tries(keys, found):
+            L = self.laws[j]
+            a_s, b_s, a_u, b_u = L["consts"]
+            if not np.isfinite(a_s):
+                continue
+            e_sig = a_s * xn[rows] + b_s
+            e_u = a_u * xn[rows] + b_u
+            xr = xi[rows][:, None]
+            sg = Xa[rows] @ L["E"].T
+            ok = np.all(L["sign"] * sg - (L["act"][:, 0] * xr + L["act"][:, 1]) > e_sig[:, None], axis=1)
+            sl = Xa[rows] @ L["slack"].T
+            ok &= np.all(sl - (L["slack_err"][:, 0] * xr + L["slack_err"][:, 1])
+                         > e_u[:, None] * L["slack_err"][:, 2], axis=1)
+            uf = Xa[rows] @ L["first"].T
+            dmax = np.max(L["first_err"][:, 0] * xr + L["first_err"][:, 1], axis=1, initial=0.0)
+            bb = (e_u * pol.h_first + dmax) * (1 + 1e-12)
+            ok &= bb <= tol
+            r = rows[ok]
+            if r.size == 0:
+                continue
+            U[r] = Xa[r] @ L["U"].T
+            U[r, :pol.m] = np.clip(uf[ok], pol.first_lo, pol.first_hi)
+            A = np.flatnonzero(self.sets[j])
+            if A.size:
+                sigma[np.ix_(r, A)] = sg[ok]
+            bound[r] = bb[ok]
+            found[r] = True
         return U, bound, sigma, found
 
     @property
@@ -302,19 +307,14 @@ class ActiveSetCache:
         sigma = np.zeros((s, p))
         found = np.zeros(s, dtype=bool)
         Xa = np.c_[X, np.ones(s)]
-        b = np.array([self._bucket.get(k.tobytes(), -1) for k in np.atleast_2d(keys)], dtype=np.int64)
-        for c in range(self.lists.shape[1]):
-            cand = np.where(b >= 0, self.lists[np.maximum(b, 0), c], -1)
-            todo = np.flatnonzero(~found & (cand >= 0))
-            for j in np.unique(cand[todo]):
-                rows = todo[cand[todo] == j]
-                Vs = Xa[rows] @ self.V[j].T
-                hit = np.all(unit_pattern(Vs, lo[rows], hi[rows]) == self.sets[j], axis=1)
-                r = rows[hit]
-                A = np.flatnonzero(self.sets[j])
-                if A.size:
-                    sigma[np.ix_(r, A)] = Xa[r] @ self.E[j].T
-                found[r] = True
+        for j, rows in self._tries(keys, found):
+            Vs = Xa[rows] @ self.V[j].T
+            hit = np.all(unit_pattern(Vs, lo[rows], hi[rows]) == self.sets[j], axis=1)
+            r = rows[hit]
+            A = np.flatnonzero(self.sets[j])
+            if A.size:
+                sigma[np.ix_(r, A)] = Xa[r] @ self.E[j].T
+            found[r] = True
         return sigma, found
 
     def c_tables(self) -> dict:
@@ -373,80 +373,11 @@ def law_certificate(pol, pat) -> dict:
     Gram matrix has no positive eigenvalue bound gets infinite constants
     (never certified).
     """
-    net = pol.net
-    p, n, m = net.n_units, net.n, pol.m
-    nu = pol.H.shape[0]
-    gam = 2.0 * pol.gamma  # gamma_k (k = nu + p + n + 2 terms, more than any sum here), doubled
-    # for the rounding of the error bounds themselves
-    c = pol.law_data()
-    A = np.flatnonzero(pat)
-    k = A.size
-    T = np.where((pat[A] > 0)[:, None], c["THi"][A], c["TLo"][A])
-    none = _no_law(pol, pat)
-    if not np.all(np.isfinite(T)):
-        return none
-    # the laws from the QP itself (the Gram matrix g H^-1 g', not I - D, which is dM away):
-    # σ_A = -S_AA^-1 (t_A + g_A H^-1 F x), u = -H^-1 (F x + g_A' σ_A)
-    lam = -1.0
-    E = np.zeros((0, n + 1))
-    if k:
-        try:
-            Lg = np.linalg.cholesky(c["S"][np.ix_(A, A)])
-            E = -_cho_solve(Lg, T + c["W"][A])
-            Ls = np.linalg.cholesky(pol.M[np.ix_(A, A)])
-            fro = float(np.linalg.norm(np.linalg.inv(Ls))) * 1.01  # rounding of the inverse
-            lam = 1.0 / fro ** 2 - 4 * k * _qp.EPS * pol.lam_max_M - pol.dM
-        except np.linalg.LinAlgError:
-            return none
-        if not (lam > 0 and np.all(np.isfinite(E))):
-            return none
-    U = -c["Q"] - c["P"][:, A] @ E
-    if k:  # one step of iterative refinement: the certificate's constants are its residuals
-        Ru = pol.H @ U + c["Fa"] + pol.g[A].T @ E
-        HRu = _cho_solve(pol.LH, Ru)
-        dE = _cho_solve(Lg, pol.g[A] @ U - T - pol.g[A] @ HRu)
-        U = U - HRu - c["P"][:, A] @ dE
-        E = E + dE
-    ex = A[pol.exact[A]]
-    if ex.size:
-        U[pol.var[ex]] = 0.0
-        U[pol.var[ex], n] = np.where(pat[ex] > 0, pol.snap_hi[ex], pol.snap_lo[ex])
-    aU = np.abs(U)
-    g, ag = pol.g, c["ag"]
-    Ru = pol.H @ U + c["Fa"] + g[A].T @ E
-    ERu = gam * (c["aH"] @ aU + c["aFa"] + ag[A].T @ np.abs(E))
-    gU = g @ U
-    agU = ag @ aU
-
-    def split(R, ER, scale=1.0):  # ||R [x; 1]||_2 <= a ||x||_2 + b
-        up = 1 + 1e-10
-        return (scale * (np.linalg.norm(R[:, :n]) + np.linalg.norm(ER[:, :n])) * up,
-                scale * (np.linalg.norm(R[:, n]) + np.linalg.norm(ER[:, n])) * up)
-
-    a_u, b_u = split(Ru, ERu, pol.inv_sqrt_lam)
-    up = 1 + 1e-10
-    if k == 0:
-        consts = (0.0, 0.0, a_u, b_u)
-    else:
-        a_b, b_b = split(gU[A] - T, gam * (agU[A] + np.abs(T)))
-        sl = np.sqrt(lam)
-        consts = ((a_u / sl + a_b / lam) * up, (b_u / sl + b_b / lam) * up,
-                  (a_u + a_b / sl) * up, (b_u + b_b / sl) * up)
-    aE = np.abs(E)
-    act = gam * np.stack([aE[:, :n].sum(axis=1), aE[:, n]], axis=1)
-    inact = pat == 0
-    hi_i = np.flatnonzero(inact & c["hi_ok"])
-    lo_i = np.flatnonzero(inact & c["lo_ok"])
-    rows = np.concatenate([c["THi"][hi_i] - gU[hi_i], gU[lo_i] - c["TLo"][lo_i]])
-    er = gam * np.concatenate([agU[hi_i] + c["aTHi"][hi_i], agU[lo_i] + c["aTLo"][lo_i]])
-    ar = np.abs(rows)
-    errs = np.stack([gam * ar[:, :n].sum(axis=1) + er[:, :n].sum(axis=1), gam * ar[:, n] + er[:, n],
-                     pol.sqrt_Mii[np.concatenate([hi_i, lo_i])]], axis=1)
-    first = U[:m]
-    af = aU[:m]
-    return {"U": U, "first": first, "E": E, "sign": pat[A].astype(float), "consts": consts, "act": act,
-            "first_err": gam * np.stack([af[:, :n].sum(axis=1), af[:, n]], axis=1),
-            "slack": rows.reshape(-1, n + 1), "slack_err": errs.reshape(-1, 3)}
+    pat = np.asarray(pat, dtype=np.int8).reshape(-1)
+    try:
+        return _law_batch(pol, pat[None], int(np.count_nonzero(pat)))[0]
+    except np.linalg.LinAlgError:  # dependent active rows, or a Gram matrix not positive definite
+        return _no_law(pol, pat)
 
 
 def law_certificates(pol, sets) -> list:
@@ -473,6 +404,7 @@ def law_certificates(pol, sets) -> list:
 
 
 def _law_batch(pol, sets, k):
+    """:func:`law_certificate` of a stack of sets with k active units each (raises LinAlgError)."""
     net = pol.net
     p, n, m = net.n_units, net.n, pol.m
     n1 = n + 1
@@ -489,20 +421,17 @@ def _law_batch(pol, sets, k):
     gA = g[A]                                  # (b, k, nu)
     PA = np.transpose(c["P"][:, A], (1, 0, 2))  # (b, nu, k)
 
-    def cho(L, B):
-        return np.linalg.solve(np.swapaxes(L, -1, -2), np.linalg.solve(L, B))
-
     lam = np.full(b, 1.0)
     if k:
         Lg = np.linalg.cholesky(c["S"][A[:, :, None], A[:, None, :]])
-        E = -cho(Lg, T + c["W"][A])
+        E = -_cho_solve(Lg, T + c["W"][A])
         Ls = np.linalg.cholesky(pol.M[A[:, :, None], A[:, None, :]])
         fro = np.linalg.norm(np.linalg.inv(Ls), axis=(1, 2)) * 1.01
         lam = 1.0 / fro ** 2 - 4 * k * _qp.EPS * pol.lam_max_M - pol.dM
         U = -c["Q"][None] - PA @ E
         Ru = pol.H @ U + c["Fa"] + np.swapaxes(gA, 1, 2) @ E
-        HRu = cho(pol.LH, Ru)
-        dE = cho(Lg, gA @ U - T - gA @ HRu)
+        HRu = _cho_solve(pol.LH, Ru)
+        dE = _cho_solve(Lg, gA @ U - T - gA @ HRu)
         U = U - HRu - PA @ dE
         E = E + dE
     else:
@@ -575,8 +504,8 @@ def _no_law(pol, pat):
 
 
 def _cho_solve(L, B):
-    """``(L L')^-1 B`` for a lower Cholesky factor ``L`` (two triangular solves, numpy only)."""
-    return np.linalg.solve(L.T, np.linalg.solve(L, B))
+    """``(L L')^-1 B`` for a lower Cholesky factor ``L`` (or a stack of them; numpy only)."""
+    return np.linalg.solve(np.swapaxes(L, -1, -2), np.linalg.solve(L, B))
 
 
 def _law_block(L):

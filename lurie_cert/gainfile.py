@@ -134,10 +134,9 @@ def save_gain(path, gain: GainFile) -> None:
 
 def is_gain_file(path) -> bool:
     """True when ``path`` is an ``.npz`` holding a ``format`` entry (a lurie-cert gain file or other)."""
-    import zipfile
+    from .io import npz_has_format
 
-    if not str(path).lower().endswith(".npz"):
-        return False
+    return npz_has_format(path)
     try:
         with zipfile.ZipFile(path) as z:
             return "format.npy" in z.namelist()

@@ -37,6 +37,7 @@ __all__ = [
     "problem_from_mapping",
     "load_states",
     "load_matrix",
+    "npz_has_format",
     "save_array",
     "atomic_write",
 ]
@@ -198,6 +199,20 @@ def load_model(path) -> MPCProblem | QP:
     for k in ("Q", "R", "P"):
         flat.pop(k, None)
     return problem_from_mapping(flat, source=str(path), require_cost=False)
+
+
+def npz_has_format(path) -> bool:
+    """True when ``path`` is an ``.npz`` archive holding a ``format`` entry (every lurie-cert file:
+    network files and gain files), read from the zip directory alone."""
+    import zipfile
+
+    if not str(path).lower().endswith(".npz"):
+        return False
+    try:
+        with zipfile.ZipFile(path) as z:
+            return "format.npy" in z.namelist()
+    except (OSError, zipfile.BadZipFile):
+        return False
 
 
 def load_matrix(path, *, name="matrix") -> np.ndarray:

@@ -286,6 +286,25 @@ def _digest(d):
     return h.hexdigest()
 
 
+def _recheck_depth(net, K, P, rate, lo, hi, tol, depth, eb, *, region, claimant):
+    """The a priori depth and error bound recomputed from K, P, the rate, the box and tol, against
+    the claimed ``depth`` and ``eb`` (a network file's, or a certificate document's); refused
+    (:class:`_Refused`, naming the field) unless they agree.  Returns the recomputed bound."""
+    from .bounds import apriori_depth, box_vertices
+
+    try:
+        b = apriori_depth(net, K, P, rate, box_vertices(lo, hi), tol)
+    except InputError as exc:
+        raise _Refused("depth", f"the a priori bound cannot be recomputed ({exc})") from None
+    if b.depth != depth:
+        raise _Refused("depth", f"the a priori depth for tol {tol:g} over the {region} is {b.depth}, "
+                                f"the {claimant} claims {depth:g}")
+    if not (b.error_bound <= eb * (1 + 1e-9) and eb <= tol):
+        raise _Refused("error_bound", f"recomputed {b.error_bound:.6g}, the {claimant} claims {eb:.6g} "
+                                      f"(tol {tol:g})")
+    return b
+
+
 class _Refused(Exception):
     def __init__(self, field, why):
         super().__init__(f"{field}: {why}")
@@ -401,8 +420,6 @@ def check_network_arrays(d, *, public_key=None, checks=None) -> tuple:
     ``(name, ok, detail)`` of every check passed; raises :class:`_Refused`
     at the first claim that fails.
     """
-    from .bounds import apriori_depth, box_vertices
-
     checks = [] if checks is None else checks
     if _text(d, "format") != FORMAT:
         raise _Refused("format", f"not a lurie-cert network file (format {str(d.get('format'))!r})")
@@ -472,16 +489,7 @@ def check_network_arrays(d, *, public_key=None, checks=None) -> tuple:
     checks.append(("Lyapunov", True, f"P positive definite (smallest eigenvalue "
                                      f"{margins.get('lyapunov', float('nan')):.3g})"))
     checks.append(("multiplier", True, f"T >= 0 (smallest entry {float(T.min()):.3g})"))
-    try:
-        b = apriori_depth(net, K, P, rate, box_vertices(lo, hi), tol)
-    except InputError as exc:
-        raise _Refused("depth", f"the a priori bound cannot be recomputed ({exc})") from None
-    if b.depth != depth:
-        raise _Refused("depth", f"the a priori depth for tol {tol:g} over the region is {b.depth}, "
-                                f"the file claims {depth}")
-    if not (b.error_bound <= eb * (1 + 1e-9) and eb <= tol):
-        raise _Refused("error_bound", f"recomputed {b.error_bound:.6g}, the file claims {eb:.6g} "
-                                      f"(tol {tol:g})")
+    b = _recheck_depth(net, K, P, rate, lo, hi, tol, depth, eb, region="region", claimant="file")
     checks.append(("depth", True, f"a priori depth {depth} recomputed: error bound {b.error_bound:.3g} "
                                   f"<= tol {tol:g} over the region"))
     return BuiltNetwork(**kw, rate=rate, error_bound=eb, P=P, T=T), checks

@@ -96,7 +96,7 @@ import numpy as np
 from .errors import InputError
 from .gainfile import GAIN_FORMAT, qp_fingerprint
 from ._util import jsonable
-from .netfile import FORMAT, _Refused, _read, check_network_arrays, scaling_name_check
+from .netfile import FORMAT, _Refused, _read, check_network_arrays, _recheck_depth, scaling_name_check
 
 __all__ = ["SCHEMA", "MARGIN", "Verification", "verify_file", "verify_certificate", "verify_network_file",
            "network_fields", "problem_document"]
@@ -492,8 +492,6 @@ def _scaling_name(name, base, scale, checks, unverified):
 
 
 def _verify_depth(doc, net, K, P, rate, order, checks, claim):
-    from .bounds import apriori_depth, box_vertices
-
     if order:
         raise _Refused("depth", "a depth bound needs an incremental (circle) certificate")
     depth = _scalar(doc, "depth")
@@ -508,15 +506,7 @@ def _verify_depth(doc, net, K, P, rate, order, checks, claim):
         raise _Refused("state_box", "lo exceeds hi")
     if not tol > 0:
         raise _Refused("tol", "must be positive")
-    try:
-        b = apriori_depth(net, K, P, rate, box_vertices(lo, hi), tol)
-    except InputError as exc:
-        raise _Refused("depth", f"the a priori bound cannot be recomputed ({exc})") from None
-    if b.depth != depth:
-        raise _Refused("depth", f"the a priori depth for tol {tol:g} over the box is {b.depth}, the document "
-                                f"claims {depth:g}")
-    if not (b.error_bound <= eb * (1 + 1e-9) and eb <= tol):
-        raise _Refused("error_bound", f"recomputed {b.error_bound:.6g}, the document claims {eb:.6g} (tol {tol:g})")
+    b = _recheck_depth(net, K, P, rate, lo, hi, tol, depth, eb, region="box", claimant="document")
     checks.append(("depth", True, f"a priori depth {b.depth} recomputed: error bound {b.error_bound:.3g} <= tol "
                                   f"{tol:g} over the box"))
     claim.update({"depth": int(b.depth), "tol": tol, "error_bound": eb})

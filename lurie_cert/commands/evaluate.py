@@ -3,7 +3,7 @@
 import numpy as np
 
 from ..errors import InfeasibleStateError, InputError
-from ..io import load_problem, load_states, save_array
+from ..io import load_problem, load_states, npz_has_format, save_array
 from ..network import implicit_network, unroll
 from . import Outcome
 from ._common import add_json, parse_gain
@@ -40,20 +40,8 @@ def register(sub):
     p.set_defaults(func=run)
 
 
-def _is_network_file(path):
-    if not str(path).lower().endswith(".npz"):
-        return False
-    import zipfile
-
-    try:
-        with zipfile.ZipFile(path) as z:
-            return "format.npy" in z.namelist()
-    except (OSError, zipfile.BadZipFile):
-        return False
-
-
 def run(args):
-    if _is_network_file(args.target):
+    if npz_has_format(args.target):
         from .evaluate_network import run_network
 
         return run_network(args)

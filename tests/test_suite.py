@@ -9,6 +9,7 @@ exists (zero-order hold, the published matrices).
 from __future__ import annotations
 
 import importlib.util
+import re
 
 import numpy as np
 import pytest
@@ -252,4 +253,19 @@ def test_files_are_what_make_suite_writes(tmp_path):
     written = make_suite.main(tmp_path)
     assert {p.name for p in written} == {p.name for p in PATHS}
     for p in written:
-        assert p.read_text() == (SUITE / p.name).read_text(), p.name
+        _assert_same_up_to_rounding(p.read_text(), (SUITE / p.name).read_text(), p.name)
+
+
+_NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
+
+
+def _assert_same_up_to_rounding(new, old, name):
+    """Same text, with every number equal to a few ulps.
+
+    The matrices come from ``scipy.linalg.expm``, whose last digit changes
+    between releases; a byte-for-byte comparison would test scipy, not the file.
+    """
+    assert _NUMBER.sub("#", new) == _NUMBER.sub("#", old), f"{name}: text differs"
+    a = np.array([float(t) for t in _NUMBER.findall(new)])
+    b = np.array([float(t) for t in _NUMBER.findall(old)])
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-15, err_msg=name)

@@ -248,7 +248,7 @@ static double lc_certify(const lc_dims *d, const lc_weights *w, const double *x,
         }
         err *= gamma;
         const double su = hi[i] - gu, sl = gu - lo[i];
-        if (!(su + err >= 0) || !(sl + err >= 0)) bad = 1;
+        if (!(su - err >= 0) || !(sl - err >= 0)) bad = 1;  /* feasibility proven, rounding included */
         if (sig[i] > 0) comp += sig[i] * ((su > 0 ? su : 0) + err);
         else if (sig[i] < 0) comp += -sig[i] * ((sl > 0 ? sl : 0) + err);
     }

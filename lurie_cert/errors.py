@@ -28,7 +28,7 @@ class DimensionError(InputError):
 
 
 class InfeasibleStateError(LurieCertError, ValueError):
-    """The MPC problem has no feasible input at some state (Assumption 1 fails)."""
+    """The MPC problem has no feasible input sequence at some state (docs/design-notes.md, "Feasibility")."""
 
     def __init__(self, message, states=None):
         super().__init__(message)

@@ -24,7 +24,7 @@ from ._util import jsonable
 from .errors import DimensionError, InfeasibleStateError, InputError, SolverFailure
 from .mpc import as_qp
 
-__all__ = ["ExactSolution", "solve_exact", "fixed_point"]
+__all__ = ["ExactSolution", "solve_exact", "fixed_point", "min_violation", "feasible_states", "refine_on_active_set"]
 
 _BATCH_MIN = 8  # below this many states the batched guess is not worth it
 
@@ -233,7 +233,8 @@ def solve_exact(qp, X, *, raise_infeasible=False) -> ExactSolution:
     if raise_infeasible and not feas.all():
         bad = np.flatnonzero(~feas)
         raise InfeasibleStateError(
-            f"{bad.size} of {batch} states are infeasible (Assumption 1 fails), first: state {bad[0]} "
+            f"{bad.size} of {batch} states are infeasible (the MPC has no input sequence that meets its "
+            f"constraints there), first: state {bad[0]} (0-based) x = {_coords(X[bad[0]])} "
             f"({reasons[bad[0]]})", states=bad)
     sol = ExactSolution(U, LAM, feas, tuple(reasons), res_all, qp.m)
     for a in (U, LAM, feas, res_all):
@@ -260,3 +261,98 @@ def fixed_point(net, X, *, raise_infeasible=True) -> tuple[np.ndarray, np.ndarra
     V = S @ np.asarray(net.D).T + net.zeta(X)
     V[~np.asarray(sol.feasible)] = np.nan
     return V, np.asarray(sol.u), sol
+
+
+def _coords(x, k=8) -> str:
+    """A state's coordinates for a message (the first ``k``)."""
+    x = np.asarray(x, dtype=float).reshape(-1)
+    more = ", ..." if x.size > k else ""
+    return "[" + ", ".join(f"{v:.6g}" for v in x[:k]) + more + "]"
+
+
+def min_violation(qp, X) -> np.ndarray:
+    """The least constraint violation any input sequence reaches at each state (0: feasible).
+
+    One linear program per state (HiGHS, through scipy): minimise ``t``
+    subject to ``G u - t <= S_u x + w`` and ``t >= 0``.  Its optimum is the
+    distance, in the max-norm over rows, of the state from meeting every
+    constraint; the MPC is feasible at ``x`` exactly when it is 0.  HiGHS
+    decides to its own tolerance (about 1e-9 here), so a state within that
+    of the feasibility boundary may come out on either side.
+    """
+    from scipy.optimize import linprog
+
+    qp = as_qp(qp)
+    X = np.atleast_2d(np.asarray(X, dtype=float))
+    G = np.asarray(qp.G)
+    nu = qp.nu
+    c = np.r_[np.zeros(nu), 1.0]
+    A = np.c_[G, -np.ones(G.shape[0])]
+    bounds = [(None, None)] * nu + [(0, None)]
+    B = X @ np.asarray(qp.S_u).T + np.asarray(qp.w)
+    out = np.zeros(X.shape[0])
+    for k in range(X.shape[0]):
+        r = linprog(c, A_ub=A, b_ub=B[k], bounds=bounds, method="highs")
+        out[k] = float(r.fun) if r.status == 0 else np.inf
+    return out
+
+
+def feasible_states(qp, X, *, tol=1e-9) -> np.ndarray:
+    """Whether the MPC has a feasible input sequence at each state (:func:`min_violation` <= ``tol``
+    times the scale of the right-hand side)."""
+    qp = as_qp(qp)
+    X = np.atleast_2d(np.asarray(X, dtype=float))
+    B = X @ np.asarray(qp.S_u).T + np.asarray(qp.w)
+    scale = np.maximum(1.0, np.abs(B).max(axis=1, initial=0.0))
+    return min_violation(qp, X) <= tol * scale
+
+
+def refine_on_active_set(qp, X, U, *, active_tol=1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """A reference solution refined on its own active set: ``(U_refined, refined)``.
+
+    ``U`` are optimal sequences from :func:`solve_exact`.  The active rows
+    (slack below ``active_tol`` relative) are taken as equalities, the KKT
+    system of that equality-constrained QP is solved, and two steps of
+    iterative refinement follow with the residuals in extended precision
+    (``numpy.longdouble``, 80-bit on x86).  The refined point is kept only
+    where it is still feasible, its multipliers keep their sign and it is
+    no farther than 1e-6 from the given one; ``refined`` says where.  Used
+    to check a network against a reference more accurate than its own
+    certified answers, never as a certificate.
+    """
+    qp = as_qp(qp)
+    X = np.atleast_2d(np.asarray(X, dtype=float))
+    U = np.atleast_2d(np.asarray(U, dtype=float)).copy()
+    H, F, G = np.asarray(qp.H), np.asarray(qp.F), np.asarray(qp.G)
+    S, w = np.asarray(qp.S_u), np.asarray(qp.w)
+    ld = np.longdouble
+    Hl, Gl, Fl, Sl, wl = (np.asarray(a, dtype=ld) for a in (H, G, F, S, w))
+    ok = np.zeros(X.shape[0], dtype=bool)
+    nu = H.shape[0]
+    for k in range(X.shape[0]):
+        x, u = X[k], U[k]
+        if not np.all(np.isfinite(u)):
+            continue
+        b = S @ x + w
+        slack = b - G @ u
+        A = np.flatnonzero(slack <= active_tol * np.maximum(1.0, np.abs(b)))
+        if A.size and (A.size > nu or np.linalg.matrix_rank(G[A]) < A.size):
+            continue  # dependent active rows: the equality system is singular
+        K = np.block([[2 * H, G[A].T], [G[A], np.zeros((A.size, A.size))]])
+        rhs = np.r_[-2 * F @ x, b[A]]
+        try:
+            z = np.linalg.solve(K, rhs)
+            for _ in range(2):
+                zl = z.astype(ld)
+                xl = x.astype(ld)
+                r_top = -2 * (Fl @ xl) - 2 * (Hl @ zl[:nu]) - Gl[A].T @ zl[nu:]
+                r_bot = (Sl[A] @ xl + wl[A]) - Gl[A] @ zl[:nu]
+                z = z + np.linalg.solve(K, np.asarray(np.r_[r_top, r_bot], dtype=float))
+        except np.linalg.LinAlgError:
+            continue
+        ur, lam = z[:nu], z[nu:]
+        feas = np.all(b - G @ ur >= -1e-9 * np.maximum(1.0, np.abs(b)))
+        if feas and np.all(lam >= -1e-9) and np.abs(ur - u).max() <= 1e-6:
+            U[k] = ur
+            ok[k] = True
+    return U, ok

@@ -74,6 +74,10 @@ class BatchResult:
     solves : (batch,) int32, active-set solves spent by the polish
     backend : "c" or "numpy"
     dtype : "float64" or "float32"
+    infeasible : (batch,) bool, states proven infeasible from the state alone (a row of the
+        QP that no input can move, or a two-sided bound with lo(x) > hi(x)); their bound is
+        inf.  Other infeasible states also get ``bound = inf`` (no certificate proves
+        feasibility there), and only an exact solver tells them from uncertified ones.
     """
 
     U: np.ndarray
@@ -84,6 +88,11 @@ class BatchResult:
     solves: np.ndarray
     backend: str
     dtype: str
+    infeasible: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.infeasible is None:
+            object.__setattr__(self, "infeasible", np.zeros(self.bound.shape[0], dtype=bool))
 
     def uncertified(self, tol) -> np.ndarray:
         """States whose bound is above ``tol``."""
@@ -100,7 +109,7 @@ class BatchResult:
         """Strict-JSON data (an infinite bound is "inf")."""
         return jsonable({"U": self.U, "layers": self.layers, "bound": self.bound, "inside": self.inside,
                          "polished": self.polished, "solves": self.solves, "backend": self.backend,
-                         "dtype": self.dtype})
+                         "dtype": self.dtype, "infeasible": self.infeasible})
 
 
 # --------------------------------------------------------------------------
@@ -319,13 +328,21 @@ def evaluate_batch(built, X, *, tol=None, early_exit=True, dtype=np.float64, chu
             sl = slice(start, start + chunk)
             U[sl], layers[sl], bound[sl], polished[sl], solves[sl] = _numpy_chunk(
                 built, const, X[sl], inside[sl], tol, early_exit, dtype, steps)
-        return BatchResult(U, layers, bound, inside, polished.astype(bool), solves, "numpy", dtype.name)
-    if backend == "c-scalar" and dtype != np.float64:
-        raise InputError("the scalar C path (that of the C export) runs in float64 only")
-    _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads, steps,
-            U, layers, bound, polished, solves, scalar=backend == "c-scalar")
-    return BatchResult(U, layers, bound, inside, polished.astype(bool), solves,
-                       "c-scalar" if backend == "c-scalar" else "c", dtype.name)
+        name = "numpy"
+    else:
+        if backend == "c-scalar" and dtype != np.float64:
+            raise InputError("the scalar C path (that of the C export) runs in float64 only")
+        _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads, steps,
+                U, layers, bound, polished, solves, scalar=backend == "c-scalar")
+        name = "c-scalar" if backend == "c-scalar" else "c"
+    # Every bound above is about the QP of the network's units.  It is the MPC's only where the
+    # conditions on x alone hold (Polisher.state_feasibility); elsewhere no bound is given, whatever
+    # the backend (the kernel's own certificates cover the units, this covers the rest).
+    proven, refuted = const["polisher"].state_feasibility(X)
+    bound[~proven] = np.inf
+    polished[~proven] = 0
+    return BatchResult(U, layers, bound, inside, polished.astype(bool), solves, name, dtype.name,
+                       infeasible=refuted)
 
 
 def _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads, steps,

@@ -135,9 +135,13 @@ class QP:
 
     @property
     def network_rows(self) -> np.ndarray:
-        """Indices of rows that depend on u (the others decide feasibility only)."""
-        scale = max(1.0, np.abs(self.G).max(initial=0.0))  # G may have no rows
-        return np.flatnonzero(np.abs(self.G).max(axis=1) > 1e-12 * scale)
+        """Indices of rows that depend on u (the others decide feasibility only).
+
+        A row is dropped only when it is identically zero: a row with tiny
+        entries (rounding in ``A^k B``) still constrains ``u``, and the
+        run-time certificates check exactly the rows they were built from.
+        """
+        return np.flatnonzero(np.any(self.G != 0, axis=1))
 
     @property
     def state_only_rows(self) -> np.ndarray:

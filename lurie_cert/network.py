@@ -142,7 +142,14 @@ class ImplicitNetwork:
 
 
 def _pair_rows(G, rows, tol=1e-10):
-    """Pair rows g_a, g_b with g_b = -c g_a, c > 0 (two sides of one bound)."""
+    """Pair rows g_a, g_b with g_b = -c g_a, c > 0 (two sides of one bound).
+
+    Only exact pairs merge: ``g_b == -c g_a`` in floating point.  A merged
+    unit stands for both rows in every certificate (its lower threshold is
+    row b's, divided by c), so a pair that is parallel only to rounding
+    (two predicted states driven by the same single input, say) would
+    certify a slightly different QP; such rows stay separate units.
+    """
     norms = np.linalg.norm(G[rows], axis=1)
     dirs = G[rows] / norms[:, None]
     units = []
@@ -155,7 +162,8 @@ def _pair_rows(G, rows, tol=1e-10):
         for j in range(i + 1, len(rows)):
             if j in used:
                 continue
-            if np.abs(dirs[i] + dirs[j]).max() <= tol:
+            if np.abs(dirs[i] + dirs[j]).max() <= tol and np.array_equal(
+                    G[rows[j]], -(norms[j] / norms[i]) * G[rows[i]]):
                 partner = j
                 break
         if partner >= 0:

@@ -218,6 +218,7 @@ class ActiveSetCache:
         Xa = np.c_[X, np.ones(s)]
         xn = np.linalg.norm(X, axis=1) * (1 + 1e-12)
         xi = np.abs(X).max(axis=1, initial=0.0)
+        found |= ~pol.state_feasibility(X)[0]  # never certified: the law's QP is not the MPC's there
         for j, rows in self._tries(keys, found):
             L = self.laws[j]
             a_s, b_s, a_u, b_u = L["consts"]
@@ -245,6 +246,7 @@ class ActiveSetCache:
                 sigma[np.ix_(r, A)] = sg[ok]
             bound[r] = bb[ok]
             found[r] = True
+        found &= np.isfinite(bound)
         return U, bound, sigma, found
 
     @property
@@ -619,8 +621,57 @@ class Polisher:
         self.dM = float(np.linalg.norm(self.M - S, 2)) + 2.0 * (nu + p) * _qp.EPS * nb
         self.lam_max_M = float(np.linalg.eigvalsh(0.5 * (self.M + self.M.T))[-1]) * (1 + 1e-8) + self.dM
         self.sqrt_Mii = np.sqrt(np.maximum(np.diag(self.M), 0.0) + self.dM)
+        # what the units do not cover: rows of G that are identically zero constrain x alone
+        # (S_r x + w_r >= 0), and a two-sided unit is feasible only where lo(x) <= hi(x)
+        zr = np.asarray(qp.state_only_rows, dtype=int)
+        self.zero_S, self.zero_w = np.asarray(qp.S_u)[zr], np.asarray(qp.w)[zr]
+        self.zero_labels = tuple(qp.labels[r] for r in zr) if len(qp.labels) == G.shape[0] else ()
+        lox, hix = np.asarray(net.lox), np.asarray(net.hix)
+        lo0, hi0 = np.asarray(net.lo0), np.asarray(net.hi0)
+        two = np.isfinite(lo0) & np.isfinite(hi0) & ~self.exact
+        # an equality (lo and hi the same affine function) has width exactly 0: feasible
+        same = two & (lo0 == hi0) & np.all(lox == hix, axis=1)
+        self.width_units = np.flatnonzero(two & ~same)
         if cache is not None:
             cache.attach(self)
+
+    def state_feasibility(self, X) -> tuple[np.ndarray, np.ndarray]:
+        """``(proven, refuted)``: the conditions on ``x`` alone, with their rounding.
+
+        The units' certificates prove that a point is the optimum of the QP
+        the units stand for.  That QP is the MPC's only where every row of
+        ``G`` that is identically zero holds (``S_r x + w_r >= 0``: a bound
+        no input can move) and every two-sided unit has ``lo(x) <= hi(x)``
+        (two parallel rows with a gap between them).  A KKT point of the
+        units puts an active unit exactly on one side, so its other side's
+        slack is exactly ``hi(x) - lo(x)``: this check is the opposite side's
+        check too.  ``proven``: every such condition holds beyond its
+        rounding (the computed value is at least its error bound ``γ (|a| |x| + |b|)``);
+        ``refuted``: one fails beyond it (no input sequence is feasible).
+        States in neither are undecided: no certificate, and not called infeasible.
+        """
+        X = np.atleast_2d(X)
+        s = X.shape[0]
+        ax = np.abs(X)
+        proven = np.ones(s, dtype=bool)
+        refuted = np.zeros(s, dtype=bool)
+        g = self.gamma
+        if self.zero_w.size:
+            sl = X @ self.zero_S.T + self.zero_w
+            err = g * (ax @ np.abs(self.zero_S).T + np.abs(self.zero_w))
+            proven &= np.all(sl >= err, axis=1)
+            refuted |= np.any(sl < -err, axis=1)
+        wu = self.width_units
+        if wu.size:
+            lo, hi = self.net.thresholds(X)
+            lo, hi = lo[:, wu], hi[:, wu]
+            err = g * (np.abs(lo) + np.abs(hi) + ax @ (self.lox_abs[wu] + self.hix_abs[wu]).T)
+            width = hi - lo
+            proven &= np.all(width >= err, axis=1)
+            refuted |= np.any(width < -err, axis=1)
+        bad = ~np.all(np.isfinite(X), axis=1)
+        proven &= ~bad
+        return proven, refuted & ~bad
 
     def law_data(self) -> dict:
         """The QP's matrices the law certificates share (computed once): ``P = H^-1 g'``,
@@ -680,6 +731,7 @@ class Polisher:
         Ub = self.point(X, sigma)
         gamma = self.gamma
         bad = np.any((sigma < 0) & ~self.has_lower, axis=1)
+        bad |= ~self.state_feasibility(X)[0]
         comp = np.zeros(X.shape[0])
         xn = np.linalg.norm(X, axis=1)
         un = np.linalg.norm(Ub, axis=1)
@@ -695,7 +747,8 @@ class Polisher:
                                + np.where(np.isfinite(lo), np.abs(lo) + ax @ self.lox_abs[gi].T, 0.0))
                 su = hi - gu
                 sl = gu - lo
-            feasible = np.all((su + err >= 0) & (sl + err >= 0), axis=1)
+            # feasibility must be proven: the computed slack at least its rounding bound
+            feasible = np.all((su - err >= 0) & (sl - err >= 0), axis=1)
             sg = sigma[:, gi]
             with np.errstate(invalid="ignore"):
                 comp = np.sum(np.where(sg > 0, sg * (np.maximum(su, 0) + err), 0.0)
@@ -740,6 +793,7 @@ class Polisher:
         gamma = self.gamma
         s = X.shape[0]
         out = np.full(s, np.inf)
+        proven = self.state_feasibility(X)[0]  # the zero rows, and every active unit's other side
         lo, hi = self.net.thresholds(X)
         ax = np.abs(X)
         gu = Ub @ self.g.T
@@ -774,7 +828,7 @@ class Polisher:
                 margin = np.minimum(hi[np.ix_(rows, I)] - gu[np.ix_(rows, I)],
                                     gu[np.ix_(rows, I)] - lo[np.ix_(rows, I)]) - err[np.ix_(rows, I)]
             inside = np.all(margin > e_u[:, None] * self.sqrt_Mii[I][None, :], axis=1)
-            ok = signs & inside
+            ok = signs & inside & proven[rows]
             out[rows[ok]] = e_u[ok] * self.h_first * (1 + 1e-12)
         return out
 

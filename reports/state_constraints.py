@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import csv
 import io
 import json
 import os
@@ -112,13 +113,11 @@ def box_arg(lo, hi):
 def read_report(path):
     """Per-state ``(layers, bound, method)`` from ``evaluate --report R.csv``."""
     layers, bound, method = [], [], []
-    with open(path) as fh:
-        next(fh)
-        for line in fh:
-            _, lay, b, meth, _ = line.strip().split(",")
-            layers.append(int(lay))
-            bound.append(float(b))
-            method.append(meth)
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh):
+            layers.append(int(row["layers"]))
+            bound.append(float(row["bound"]))
+            method.append(row["method"])
     return np.array(layers), np.array(bound), np.array(method)
 
 

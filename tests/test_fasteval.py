@@ -262,11 +262,13 @@ def test_cli_evaluate_network(net_files, nets, tmp_path, capsys):
     assert data["outside_region"] == 1
     assert "float32_error_effect" not in data
     lines = (tmp_path / "r.csv").read_text().splitlines()
-    assert lines[0] == "state,layers,bound,method,inside_region"
+    assert lines[0] == "state,layers,bound,method,inside_region,status"
     rows = [line.split(",") for line in lines[1:]]
     assert len(rows) == 51
     np.testing.assert_array_equal([int(r[1]) for r in rows], rep.layers)
     assert {r[3] for r in rows} <= {"network", "polished"}
+    assert {r[5] for r in rows} <= {"certified", "polished"}
+    assert data["infeasible"] == 0 and data["statuses"]["uncertified"] == 0
     np.testing.assert_array_equal([int(r[4]) for r in rows], [1] * 50 + [0])
 
 

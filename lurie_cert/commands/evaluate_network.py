@@ -3,13 +3,22 @@
 Dispatched from :mod:`lurie_cert.commands.evaluate` for network files.  The
 states run through :func:`lurie_cert.fasteval.evaluate_batch` (compiled
 kernel, chunked, certified early exit and verified polish); every state gets
-a bound on its first-move error, and the states whose bound is above the
-tolerance are counted (``uncertified``; with ``--fallback exact`` they are
-solved exactly instead and marked so).  States outside the network's
-certified region are counted (``outside_region``): the a priori depth was
-certified over the region only, so theirs are the run-time bounds alone.
+a bound on its first-move error and one status (``STATUSES``):
 
-This path imports numpy only (no scipy, no CVXPY), so that it starts fast.
+- ``certified``: the network's own bound (early exit, a priori depth);
+- ``polished``: the verified active-set polish or a cached law;
+- ``fallback_exact``: no bound within the tolerance, solved exactly (``--fallback exact``);
+- ``uncertified``: no bound within the tolerance (the network's output is kept);
+- ``infeasible``: the MPC has no feasible input sequence there (bound inf, output NaN).
+
+Every state is written, whatever the others' statuses.  States outside the
+network's certified region are flagged separately (``inside_region``): the a
+priori depth was certified over the region only, so theirs are the run-time
+bounds alone, and any status can go with it.
+
+Without an uncertified state this path imports numpy only (no scipy, no
+CVXPY), so that it starts fast; feasibility is decided (a linear program
+per state) only for the states that have no certified bound.
 """
 
 from __future__ import annotations
@@ -42,29 +51,37 @@ def _check_destination(path, suffixes, flag):
         raise InputError(f"{flag} {path}: is a directory")
 
 
-_METHODS = ("network", "polished", "exact")
+_METHODS = ("network", "polished", "exact", "none")
+STATUSES = ("certified", "polished", "fallback_exact", "uncertified", "infeasible")
 
 
-def write_report(path, result, method):
-    """Per-state layers used, bound, method and region flag, as .csv or .json (atomic).
+def write_report(path, result, method, status=None):
+    """Per-state layers used, bound, method, status and region flag, as .csv or .json (atomic).
 
-    ``method`` per state: 0 network (early exit or cap), 1 polished, 2 exact fallback.
+    States are numbered from 0.  ``method`` per state: 0 network (early exit
+    or cap), 1 polished, 2 exact fallback, 3 none (infeasible); ``status``
+    per state: an index into ``STATUSES`` (default: from ``method`` and the
+    bound).  An infinite bound is written ``inf`` in the .csv and ``null``
+    in the .json (strict JSON has no infinity).
     """
     path = Path(path)
     idx = np.arange(result.layers.size)
+    if status is None:
+        status = np.where(method == 2, 2, np.where(method == 1, 1, np.where(np.isfinite(result.bound), 0, 3)))
     if path.suffix.lower() == ".csv":
-        table = np.column_stack([idx, result.layers, result.bound, method, result.inside.astype(int)])
+        table = np.column_stack([idx, result.layers, result.bound, method, result.inside.astype(int), status])
 
         def writer(tmp):
             with open(tmp, "w") as fh:
-                fh.write("state,layers,bound,method,inside_region\n")
+                fh.write("state,layers,bound,method,inside_region,status\n")
                 for row in table:
                     fh.write(f"{int(row[0])},{int(row[1])},{row[2]:.17g},{_METHODS[int(row[3])]},"
-                             f"{int(row[4])}\n")
+                             f"{int(row[4])},{STATUSES[int(row[5])]}\n")
     else:
         doc = {"layers": result.layers.tolist(),
                "bound": [b if np.isfinite(b) else None for b in result.bound.tolist()],
                "method": [_METHODS[int(k)] for k in method],
+               "status": [STATUSES[int(k)] for k in status],
                "inside_region": result.inside.tolist()}
 
         def writer(tmp):
@@ -95,21 +112,36 @@ def run_network(args):
     dtype = np.float32 if args.float32 else np.float64
     res = evaluate_batch(built, X, tol=tol, dtype=dtype, threads=args.threads)
     tol_used = built.tol if tol is None else float(tol)
-    U, bound = res.U, res.bound
+    U, bound = res.U.copy(), res.bound.copy()
     method = np.where(res.polished, 1, 0).astype(np.int8)
-    uncert = ~(bound <= tol_used)
-    n_uncert = int(np.count_nonzero(uncert))
-    if args.fallback == "exact" and n_uncert:
+    infeasible = np.asarray(res.infeasible, dtype=bool).copy()
+    uncert = ~(bound <= tol_used) & ~infeasible
+    if uncert.any():
+        # only here does the command need scipy: who has no feasible input sequence at all?
+        from ..exact import feasible_states
+
+        idx = np.flatnonzero(uncert)
+        infeasible[idx[~feasible_states(built.net.qp, X[idx])]] = True
+        uncert &= ~infeasible
+    if args.fallback == "exact" and uncert.any():
         from ..exact import solve_exact
 
-        sol = solve_exact(built.net.qp, X[uncert], raise_infeasible=True)
-        U = U.copy()
-        U[uncert] = np.clip(np.asarray(sol.u)[:, : built.m], *_first_box(built))
-        bound = bound.copy()
-        bound[uncert] = 0.0
-        method[uncert] = 2
+        idx = np.flatnonzero(uncert)
+        sol = solve_exact(built.net.qp, X[idx])
+        ok = np.asarray(sol.feasible)
+        U[idx[ok]] = np.clip(np.asarray(sol.u)[ok, : built.m], *_first_box(built))
+        bound[idx[ok]] = 0.0
+        method[idx[ok]] = 2
+        infeasible[idx[~ok]] = True  # the exact solver found no feasible sequence either
+        uncert[idx] = False
+    U[infeasible] = np.nan
+    bound[infeasible] = np.inf
+    method[infeasible] = 3
+    status = np.where(infeasible, 4, np.where(uncert, 3, np.where(method == 2, 2, np.where(method == 1, 1, 0))))
+    n_uncert, n_infeas = int(np.count_nonzero(uncert)), int(np.count_nonzero(infeasible))
     outside = int(np.count_nonzero(~res.inside))
-    finite = bound[np.isfinite(bound)]
+    answered = ~infeasible
+    finite = bound[answered][np.isfinite(bound[answered])]
     data = {
         "status": "ok", "reason": None,
         "method": "certified network" if built.certified else "network with run-time certificates",
@@ -119,17 +151,31 @@ def run_network(args):
         "layers_min": int(res.layers.min()), "depth": int(built.depth),
         "apriori_depth": int(built.depth) if built.certified else None,
         "polished": float(np.mean(res.polished)),
-        "uncertified": n_uncert if args.fallback != "exact" else 0,
+        "uncertified": n_uncert,
+        "infeasible": n_infeas,
         "fallback_exact": int(np.count_nonzero(method == 2)),
-        "bound_max": float(bound.max()) if finite.size == bound.size else None,
+        "bound_max": float(finite.max()) if finite.size and finite.size == answered.sum() else None,
+        "bound_max_scope": "over the feasible states",
         "rate": float(built.rate) if built.certified else None,
         "outside_region": outside,
+        "statuses": {name: int(np.count_nonzero(status == k)) for k, name in enumerate(STATUSES)},
     }
     code = 0
-    if data["uncertified"]:
-        data["status"] = "uncertified"
-        data["reason"] = (f"{n_uncert} of {X.shape[0]} states have no certified bound within tol "
-                          f"{tol_used:g} (use --fallback exact to solve them exactly)")
+    reasons = []
+    if n_uncert:
+        first = int(np.flatnonzero(uncert)[0])
+        reasons.append(f"{n_uncert} of {X.shape[0]} states have no certified bound within tol {tol_used:g}, "
+                       f"first: state {first} (0-based) x = {_coords(X[first])} (use --fallback exact to "
+                       f"solve them exactly)")
+    if n_infeas:
+        first = int(np.flatnonzero(infeasible)[0])
+        reasons.append(f"{n_infeas} of {X.shape[0]} states are infeasible: the MPC has no input sequence "
+                       f"that meets its constraints there (their output is NaN, their bound inf), first: "
+                       f"state {first} (0-based) x = {_coords(X[first])}; 'lurie-cert feasible-set' "
+                       f"computes the feasible states' region")
+    if reasons:
+        data["status"] = "uncertified" if n_uncert else "infeasible"
+        data["reason"] = "; ".join(reasons)
         code = 1
     if args.float32:
         effect, k = float32_error_effect(built, X, res.U, sample=_F32_SAMPLE, tol=tol)
@@ -141,9 +187,9 @@ def run_network(args):
         save_array(args.output, U)
         data["output"] = args.output
     else:
-        data["u"] = U.tolist()
+        data["u"] = [[v if np.isfinite(v) else None for v in row] for row in U.tolist()]
     if args.report:
-        write_report(args.report, _Report(res.layers, bound, res.inside), method)
+        write_report(args.report, _Report(res.layers, bound, res.inside), method, status)
         data["report"] = args.report
     return Outcome(code, data, _text(data, X, U, args))
 
@@ -151,6 +197,11 @@ def run_network(args):
 class _Report:
     def __init__(self, layers, bound, inside):
         self.layers, self.bound, self.inside = layers, bound, inside
+
+
+def _coords(x, k=8):
+    x = np.asarray(x, dtype=float).reshape(-1)
+    return "[" + ", ".join(f"{v:.6g}" for v in x[:k]) + (", ..." if x.size > k else "") + "]"
 
 
 def _first_box(built):
@@ -171,7 +222,7 @@ def _text(data, X, U, args):
              f"  layers used: mean {data['layers_mean']:.2f}, max {data['layers_max']} ({cap}); "
              f"{100 * data['polished']:.1f}% certified exact by the verified polish; bound on |u - u*|: "
              f"max {bmax} (tolerance {data['tol']:.3g})"]
-    if data["uncertified"]:
+    if data["uncertified"] or data["infeasible"]:
         lines.append(f"  NOT CERTIFIED: {data['reason']}")
     if data["fallback_exact"]:
         lines.append(f"  {data['fallback_exact']} state(s) had no certified bound within the tolerance and "

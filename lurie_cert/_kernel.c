@@ -101,21 +101,32 @@ LC_INLINE void SUF(lc_finish)(const lc_dims *d, const lc_weights *w, const int p
 {
     const int n = d->n, m = d->m, nu = d->nu;
     double sd[p];
+    (void)lo; (void)hi;
+    /* The output map in double, from the iterate and the double thresholds: the map whose
+     * error the bounds below are about (float32 thresholds would move sigma by |t| eps32). */
     for (int i = 0; i < p; i++) {
-        REAL c = v[i] < lo[i] ? lo[i] : v[i];
-        c = c > hi[i] ? hi[i] : c;
-        sd[i] = (double)(v[i] - c);
+        const double vi = (double)v[i];
+        double c = vi < lod[i] ? lod[i] : vi;
+        c = c > hid[i] ? hid[i] : c;
+        sd[i] = vi - c;
     }
+    double out_err = 0;  /* rounding of the output map's sums (float mode), gamma_k sum |terms| */
     for (int k = 0; k < m; k++) {
-        double acc = 0, acc2 = 0;
-        for (int i = 0; i < n; i++) acc += x[i] * w->Yf[k * n + i];
-        for (int i = 0; i < p; i++) acc2 += sd[i] * w->WfT[(size_t)i * nu + k];
+        double acc = 0, acc2 = 0, mag = 0;
+        for (int i = 0; i < n; i++) { acc += x[i] * w->Yf[k * n + i]; mag += fabs(x[i] * w->Yf[k * n + i]); }
+        for (int i = 0; i < p; i++) {
+            acc2 += sd[i] * w->WfT[(size_t)i * nu + k];
+            mag += fabs(sd[i] * w->WfT[(size_t)i * nu + k]);
+        }
         double uk = acc + acc2;
+        const double ek = mag * (n + p + 2) * 2.220446049250313e-16 * 1.01;
+        out_err = ek > out_err ? ek : out_err;
         uk = uk < w->first_lo[k] ? w->first_lo[k] : uk;
         u[k] = uk > w->first_hi[k] ? w->first_hi[k] : uk;
     }
     double b = blip;
     (void)lip;
+    (void)out_err;
 #if LC_F32
     if (d->certified && lip) {
         double wv[p], tw[p], y[p];
@@ -136,7 +147,7 @@ LC_INLINE void SUF(lc_finish)(const lc_dims *d, const lc_weights *w, const int p
         }
         double ss = 0;
         for (int k = 0; k < p; k++) ss += y[k] * y[k];
-        b = d->factor1 * sqrt(ss);
+        b = d->factor1 * sqrt(ss) * (1 + 1e-12) + out_err;
     }
 #endif
     if (at_cap) {

@@ -486,14 +486,19 @@ def _numpy_chunk(built, const, X, inside, tol, early_exit, dtype, steps):
         return S @ B1 + za if k_zero else Va @ A1 + S @ B1 + za
 
     def finish(ids, V, b_lip, at_cap):
-        """Output of the states ``ids`` at iterate ``V`` with their Lipschitz bound (or inf)."""
-        S = (V - np.clip(V, lo[ids], hi[ids])).astype(np.float64)
+        """Output of the states ``ids`` at iterate ``V`` with their Lipschitz bound (or inf).
+
+        The output map runs in float64 from the iterate and the float64 thresholds: it is the
+        map whose error the bounds are about (float32 thresholds would move σ by ``|t| eps32``).
+        """
+        V64 = V.astype(np.float64)
+        S = V64 - np.clip(V64, lo64[ids], hi64[ids])
         Ub, b_gap = pol.certify(X[ids], S, tol=tol) if at_cap else (None, None)
         Ufull = X[ids] @ net.Yf.T + S @ net.Wf.T
         b = np.asarray(b_lip, dtype=np.float64)
         if dtype == np.float32 and certified:
-            b = np.where(np.isfinite(b), _honest_bound(const, X[ids], V.astype(np.float64), lo64[ids],
-                                                       hi64[ids]), b)
+            b = np.where(np.isfinite(b), _honest_bound(const, X[ids], V64, lo64[ids], hi64[ids])
+                         + _output_rounding(net, X[ids], S), b)
         if at_cap:
             if certified and dtype == np.float64:  # the a priori bound is for exact layers, not float32
                 b = np.where(inside[ids], np.minimum(b, eb), b)
@@ -514,11 +519,12 @@ def _numpy_chunk(built, const, X, inside, tol, early_exit, dtype, steps):
         b = factor * np.linalg.norm((Vn - V) @ R, axis=1) if certified else np.full(N, np.inf)
         if certified:
             b = np.where(inside, eb, b)
-        S = (Vn - np.clip(Vn, lo, hi)).astype(np.float64)
+        V64 = Vn.astype(np.float64)
+        S = V64 - np.clip(V64, lo64, hi64)
         U[:] = pol.project_first(X @ net.Yf.T + S @ net.Wf.T)
         bound[:] = b
         if dtype == np.float32 and certified:
-            bound[:] = _honest_bound(const, X, Vn.astype(np.float64), lo64, hi64)
+            bound[:] = _honest_bound(const, X, V64, lo64, hi64) + _output_rounding(net, X, S)
         return U, layers, bound, polished, solves
     idx = np.arange(N)
     last = np.full((N, p), 2, dtype=np.int8)  # the last active set polished (none yet)
@@ -568,7 +574,15 @@ def _honest_bound(const, X, W, lo, hi):
     TW = S @ const["B1"] + X @ const["C1"] + const["c0"]
     if not const["kzero"]:
         TW = TW + W @ const["A1"]
-    return const["factor1"] * np.linalg.norm((TW - W) @ const["R"], axis=1)
+    return const["factor1"] * np.linalg.norm((TW - W) @ const["R"], axis=1) * (1 + 1e-12)
+
+
+def _output_rounding(net, X, S):
+    """Rounding of the float64 output map ``Y_f x + W_f σ`` (first move): ``γ_k Σ |terms|``, max over moves."""
+    m = net.m
+    mag = np.abs(X) @ np.abs(np.asarray(net.Yf)[:m]).T + np.abs(S) @ np.abs(np.asarray(net.Wf)[:m]).T
+    k = X.shape[1] + S.shape[1] + 2
+    return mag.max(axis=1) * k * 2.220446049250313e-16 * 1.01
 
 
 def float32_error_effect(built, X, U32, *, sample=20000, seed=0, tol=None, backend="auto") -> tuple[float, int]:

@@ -28,7 +28,7 @@ import numpy as np
 
 from ._util import check_choice
 from .bounds import apriori_depth, box_vertices
-from .errors import InputError, NotCertifiable
+from .errors import InfeasibleStateError, InputError, NotCertifiable
 from .netfile import BuiltNetwork, PolishSchedule
 from .network import FORMULATIONS, SCALINGS, implicit_network, obstruction
 
@@ -153,11 +153,15 @@ class BuildResult:
         b, c, k = self.built, self.chosen, self.check
         if not b.certified:
             box = ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(b.region_lo, b.region_hi))
+            part = ""
+            if "feasible_fraction" in self.extra:
+                part = (f" (its feasible part: {100 * self.extra['feasible_fraction']:.1f}% of the box, "
+                        f"{self.extra['feasible_fraction_scope']})")
             return "\n".join([
                 f"NETWORK WITHOUT A CONVERGENCE CERTIFICATE (measured): {b.net.n_units} units, K = 0, "
                 f"{b.net.scaling} scaling",
                 f"  {self.reason}",
-                f"  on {k['states']} sampled states of the box {box} (measured): "
+                f"  on {k['states']} sampled states of the box {box}{part} (measured): "
                 f"{100 * (1 - k['uncertified_share']):.2f}% certified within tol {b.tol:g} by the cap of "
                 f"{b.depth} layers, {100 * k['polished']:.1f}% polished exactly, {k['layers_mean']:.2f} "
                 f"layers on average; every reported bound held against the exact MPC",
@@ -174,6 +178,10 @@ class BuildResult:
                  f"{k['layers_max']} at most, {100 * k['polished']:.1f}% polished exactly, worst error "
                  f"{k['error_max']:.3g} against the exact MPC, every reported bound held",
                  f"  chosen because: {c['why']}"]
+        if "feasible_fraction" in self.extra:
+            lines.insert(1, f"  over the FEASIBLE PART of the box only: {100 * self.extra['feasible_fraction']:.1f}% "
+                            f"of its states are feasible ({self.extra['feasible_fraction_scope']}); "
+                            f"infeasible states are reported as such at run time, never with a bound")
         if "soft" in self.extra:
             sf = self.extra["soft"]
             lines.insert(1, f"  for the SOFT MPC: {sf['softened_bounds']} state/general bounds penalised by "
@@ -253,6 +261,50 @@ def _work(net, K, schedule_result, problem_sizes):
 _MEASURE_CAP = 4096  # layers run on the samples to measure a network without a certificate
 
 
+class _Reference:
+    """The exact MPC at the sampled states, as the build's self-check uses it.
+
+    The check compares each answer's error with its certified bound.  The
+    reference is itself a floating-point solution, and a certified answer
+    can be more accurate than it (bounds of 1e-13 against a reference off by
+    1e-13), so wherever an error exceeds its bound the reference is first
+    refined on its own active set (:func:`lurie_cert.exact.refine_on_active_set`,
+    residuals in extended precision) and the error measured again; a state
+    whose reference cannot be refined keeps the plain comparison.
+    """
+
+    def __init__(self, qp, X, U_full):
+        self.qp, self.X = qp, X
+        self.U = np.array(U_full, dtype=float)
+        self.first = self.U[:, : qp.m]
+        self.refined = np.zeros(X.shape[0], dtype=bool)
+
+    def error(self, U_first, bound, rows=None) -> np.ndarray:
+        """``|u - u*|_inf`` per state of ``rows`` (all states by default), refined where above ``bound``."""
+        from .exact import refine_on_active_set
+
+        rows = np.arange(self.X.shape[0]) if rows is None else np.asarray(rows)
+        err = np.abs(np.asarray(U_first) - self.first[rows]).max(axis=1)
+        sus = np.flatnonzero((err > np.asarray(bound)) & ~self.refined[rows])
+        if sus.size:
+            idx = rows[sus]
+            Ur, ok = refine_on_active_set(self.qp, self.X[idx], self.U[idx])
+            self.U[idx[ok]] = Ur[ok]
+            self.first = self.U[:, : self.qp.m]
+            self.refined[idx] = True
+            err = np.abs(np.asarray(U_first) - self.first[rows]).max(axis=1)
+        return err
+
+    def describe(self, U_first, bound, rows=None, k=3) -> str:
+        """The failing states (0-based), their coordinates, errors and bounds, for a message."""
+        rows = np.arange(self.X.shape[0]) if rows is None else np.asarray(rows)
+        err = self.error(U_first, bound, rows)
+        bad = np.flatnonzero(err > np.asarray(bound))
+        parts = [f"state {int(rows[i])} x = [" + ", ".join(f"{v:.6g}" for v in self.X[rows[i]][:6])
+                 + f"] error {err[i]:.3g} > bound {np.asarray(bound)[i]:.3g}" for i in bad[:k]]
+        return "; ".join(parts) + (" ..." if bad.size > k else "")
+
+
 def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say):
     """A network without a convergence certificate: every evaluation is certified at run time.
 
@@ -287,7 +339,7 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
         cap = int(min(_MEASURE_CAP, max(32, 2 * int(res.layers[ok].max(initial=0)))))
         cand = replace(probe, depth=cap)
         res = evaluate_batch(cand, X)
-        err = np.abs(res.U - U_star).max(axis=1)
+        err = U_star.error(res.U, res.bound)
         row = {"scaling": net.scaling, "gain": "0", "certified": False, "claim": "measured",
                "rate": None, "lower_bound": None, "depth": cap, "layer_cost": _layer_cost(p, K),
                "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps",
@@ -304,7 +356,9 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
     _, row, built, res, err = best
     if row["unsound"]:
         raise NotCertifiable(f"internal check failed: {row['unsound']} sampled states have an error above "
-                             f"their reported bound; refusing to build")
+                             f"their reported bound, against the exact MPC refined on its active set "
+                             f"({U_star.describe(res.U, res.bound)}); refusing to build (please report "
+                             f"this: a certified bound below its error is a bug)")
     share = row["uncertified"] / X.shape[0]
     why = (f"no slope-class certificate can exist ({obs.reason.split(':')[0]}); the schedule with the "
            f"fewest uncertified sampled states ({row['uncertified']}), then the least work; the cap of "
@@ -361,7 +415,7 @@ def soft_violation_bound(problem, weight, box_lo, box_hi) -> tuple[float, dict]:
 
 def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling="auto",
                   structure="full", check_samples=2000, cache_samples=None, seed=0,
-                  soft=None, progress=None) -> BuildResult:
+                  soft=None, feasible_part=False, progress=None) -> BuildResult:
     """Build a network with a certified depth and the cheapest measured work; raise if it cannot.
 
     Parameters
@@ -390,6 +444,13 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
         cache (:class:`lurie_cert.polish.ActiveSetCache`; default
         ``5 * check_samples``, 0 for no cache).  The work is measured on the
         check states, which the cache has not seen.
+    feasible_part : bool
+        Build over the feasible part of the box: sampled states where the MPC
+        has no feasible input sequence are dropped (by default they make the
+        build fail).  Every sampled and measured statement is then about the
+        feasible states of the box, and the result reports
+        ``feasible_fraction``, measured on the random states.  At run time an
+        infeasible state is reported as such, never with a bound.
     progress : callable, optional
         Called with one-line strings (the CLI prints them on stderr).
 
@@ -434,12 +495,42 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     n_cache = 5 * int(check_samples) if cache_samples is None else int(cache_samples)
     Xc = rng.uniform(box_lo, box_hi, size=(n_cache, box_lo.size))
     say(f"build: exact MPC at {X.shape[0] + n_cache} sampled states")
-    U_star = np.asarray(solve_exact(qp, X, raise_infeasible=True).u)[:, : qp.m]
-    Vc = fixed_point(probe, Xc)[0] if n_cache else None
-    optimal = unit_pattern(Vc, *probe.thresholds(Xc)) if n_cache else None
+    sol = solve_exact(qp, X)
+    feasible_info = None
+    if feasible_part:
+        feas = np.asarray(sol.feasible)
+        n_vert = X.shape[0] - int(check_samples)
+        frac = float(feas[n_vert:].mean()) if check_samples else float(feas.mean())
+        if not feas.any():
+            raise NotCertifiable("no sampled state of the box is feasible: the MPC has no input sequence "
+                                 "that meets its constraints anywhere in it ('lurie-cert feasible-set' "
+                                 "computes the feasible states' region)")
+        say(f"build: {int(feas.sum())} of {feas.size} sampled states are feasible; building over them")
+        X, sol = X[feas], solve_exact(qp, X[feas])
+        feasible_info = {"feasible_fraction": frac,
+                         "feasible_fraction_scope": f"measured on {int(check_samples)} random states of the box",
+                         "claims": "about the feasible states of the box only; infeasible states are "
+                                   "reported as infeasible at run time, never with a bound"}
+        if n_cache:
+            Vc, _, csol = fixed_point(probe, Xc, raise_infeasible=False)
+            Xc, Vc = Xc[np.asarray(csol.feasible)], Vc[np.asarray(csol.feasible)]
+    elif not np.all(sol.feasible):
+        bad = np.flatnonzero(~np.asarray(sol.feasible))
+        x0 = ", ".join(f"{v:.6g}" for v in X[bad[0]][:8])
+        raise InfeasibleStateError(
+            f"{bad.size} of {X.shape[0]} sampled states of the box are infeasible (the MPC has no input "
+            f"sequence that meets its constraints there), first: state {bad[0]} (0-based) x = [{x0}]; use "
+            f"--feasible-part to build over the feasible part of the box, or 'lurie-cert feasible-set' to "
+            f"find a region of feasible states", states=bad)
+    U_star = _Reference(qp, X, sol.u)
+    if not feasible_part:
+        Vc = fixed_point(probe, Xc)[0] if n_cache else None
+    optimal = unit_pattern(Vc, *probe.thresholds(Xc)) if n_cache and Xc.shape[0] else None
+    n_cache = Xc.shape[0]
     vertices = box_vertices(box_lo, box_hi)
     if obs is not None:
-        return _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say)
+        out = _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say)
+        return _with_feasible_part(out, feasible_info)
     rows, ok_rows, bases = [], [], []
     for label, net in _candidates(qp, formulation, scaling, structure):
         D = np.asarray(net.D)
@@ -474,7 +565,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
             caches[sched.first] = ActiveSetCache.from_samples(net, run["patterns"][sched.first], optimal)
         cand = replace(base, polish=sched, cache=caches.get(sched.first))
         res = evaluate_batch(cand, X[measure_rows])  # the work on random states; the box's vertices
-        err = np.abs(res.U - U_star[measure_rows]).max(axis=1)  # are checked once, for the choice
+        err = U_star.error(res.U, res.bound, measure_rows)  # are checked once, for the choice
         row = {**info, "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps",
                "cached_sets": 0 if cand.cache is None else cand.cache.n_sets,
                "layers_mean": float(res.layers.mean()), "layers_max": int(res.layers.max()),
@@ -508,7 +599,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     least = min(r[0]["work"] for r in ok_rows)
     row, built, res, err = best
     res = evaluate_batch(built, X)  # the chosen network on every sampled state and vertex
-    err = np.abs(res.U - U_star).max(axis=1)
+    err = U_star.error(res.U, res.bound)
     fastest = min((r for r in rows if r.get("certified")), key=lambda r: r["rate"])
     why = (f"the least measured work on the sampled states ({row['work']:.0f} multiply-adds per state; "
            f"{least:.0f} for the cheapest candidate of any worst case) among the candidates whose "
@@ -527,13 +618,23 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
              "layers_mean": float(res.layers.mean()), "layers_max": int(res.layers.max()),
              "measured": "on the sampled states only"}
     if not (check["unsound"] == 0 and err.max() <= tol):
-        raise NotCertifiable(f"internal check failed: the network misses the tolerance at a sampled "
-                             f"state (error {err.max():.3g}, tol {tol:.3g}); refusing to build")
+        raise NotCertifiable(f"internal check failed: the network misses the tolerance or its bound at a "
+                             f"sampled state (error {err.max():.3g}, tol {tol:.3g}; "
+                             f"{U_star.describe(res.U, np.minimum(res.bound, tol))}); refusing to build")
     extra = {}
     if soft_info is not None:
         U_hard = np.asarray(solve_exact(hard, X, raise_infeasible=True).u)[:, : qp.m]
-        soft_info["first_move_soft_vs_hard_max"] = float(np.abs(U_star - U_hard).max())
+        soft_info["first_move_soft_vs_hard_max"] = float(np.abs(U_star.first - U_hard).max())
         soft_info["first_move_soft_vs_hard_note"] = "measured on the sampled states"
         built = replace(built, provenance={**built.provenance, "soft": soft_info})
         extra = {"soft": soft_info}
-    return BuildResult(built, chosen, tuple(rows), check, extra=extra)
+    return _with_feasible_part(BuildResult(built, chosen, tuple(rows), check, extra=extra), feasible_info)
+
+
+def _with_feasible_part(result, info):
+    """The build's result scoped to the feasible part of its box (``build --feasible-part``)."""
+    if info is None:
+        return result
+    built = replace(result.built, provenance={**result.built.provenance, "feasible_part": info})
+    return replace(result, built=built, extra={**result.extra, **info},
+                   check={**result.check, "measured": "on the feasible sampled states only"})

@@ -11,7 +11,7 @@ __all__ = ["Outcome", "COMMANDS"]
 
 # Order is the order of ``lurie-cert --help``.
 COMMANDS = ("condense", "evaluate", "certify", "synthesize", "build", "export", "recover", "example", "verify",
-            "closed_loop")
+            "closed_loop", "feasible_set")
 
 
 @dataclass

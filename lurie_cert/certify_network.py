@@ -278,11 +278,12 @@ def regional_certificate(problem, net, K, obs, *, solver="auto", states=None, sa
     t0 = time.perf_counter()
     say = progress or (lambda line: None)
     if states is None:
-        lo, hi = _constraint_box(problem, net.n)
+        lo, hi, box_source = _constraint_box(problem, net.n)
         states = np.random.default_rng(seed).uniform(lo, hi, size=(samples, net.n))
     else:
         states = np.atleast_2d(states)
         lo, hi = states.min(axis=0), states.max(axis=0)
+        box_source = "the bounding box of the given states"
     V, U, sol = fixed_point(net, states, raise_infeasible=False)
     feas = np.asarray(sol.feasible)
     network = {"formulation": net.formulation, "scaling": net.scaling,
@@ -364,6 +365,7 @@ def regional_certificate(problem, net, K, obs, *, solver="auto", states=None, sa
                         f"the error contracts at that active set's rate; a cold start (w = 0) is in general "
                         f"outside every ellipsoid"),
         "state_box": [np.asarray(lo).tolist(), np.asarray(hi).tolist()],
+        "state_box_source": box_source,
         "states_sampled": int(states.shape[0]), "states_feasible": int(X.shape[0]),
         "states_covered": int(covered), "active_sets_total": len(ordered),
         "active_sets_tried": len(out_groups), "time_budget_s": float(time_budget),
@@ -371,7 +373,7 @@ def regional_certificate(problem, net, K, obs, *, solver="auto", states=None, sa
         "local_rate_max": max(local_rates) if local_rates else None,
         "active_sets": out_groups,
     }
-    reason = (f"no global certificate can exist ({obs.reason.split(':')[0]}: {obs.reason.split(': ', 2)[-1][:200]}). "
+    reason = (f"no global certificate can exist ({obs.reason}). Sampled region: {box_source}. "
               f"Local certificates: {len(local_rates)} of {len(out_groups)} active sets tried "
               f"({covered} of {X.shape[0]} sampled states covered)"
               + ("; stopped by the time budget" if stopped else "")
@@ -381,8 +383,52 @@ def regional_certificate(problem, net, K, obs, *, solver="auto", states=None, sa
 
 
 def _constraint_box(problem, n):
-    lo = np.asarray(getattr(problem, "x_min", np.full(n, -np.inf)), float)
-    hi = np.asarray(getattr(problem, "x_max", np.full(n, np.inf)), float)
+    """``(lo, hi, source)``: the default region to sample, and a sentence saying what it is.
+
+    Bounded components keep their state bounds.  An unbounded component
+    takes the extent of the MPC's feasible states along it (its support
+    function, one LP per side, with the bounded components boxed), which is
+    finite when the constraints stop the state somewhere (a pendulum that
+    moves too fast cannot be kept within its angle bound); where even that
+    is unbounded, the largest finite bound of the problem (or 1).
+    """
+    lo = np.asarray(getattr(problem, "x_min", np.full(n, -np.inf)), float).copy()
+    hi = np.asarray(getattr(problem, "x_max", np.full(n, np.inf)), float).copy()
     finite = np.concatenate([np.abs(lo[np.isfinite(lo)]), np.abs(hi[np.isfinite(hi)])])
     fill = finite.max() if finite.size else 1.0
-    return np.where(np.isfinite(lo), lo, -fill), np.where(np.isfinite(hi), hi, fill)
+    free = ~(np.isfinite(lo) & np.isfinite(hi))
+    if not free.any():
+        return lo, hi, "the problem's state bounds"
+    if not free.all():
+        from scipy.optimize import linprog
+
+        from .mpc import as_qp
+
+        qp = as_qp(problem)
+        G, S, w = np.asarray(qp.G), np.asarray(qp.S_u), np.asarray(qp.w)
+        A = np.c_[-S, G]
+        bounds = [(a if np.isfinite(a) else None, b if np.isfinite(b) else None) for a, b in zip(lo, hi)]
+        bounds += [(None, None)] * qp.nu
+        for i in np.flatnonzero(free):
+            for side in (1.0, -1.0):
+                c = np.zeros(n + qp.nu)
+                c[i] = -side
+                r = linprog(c, A_ub=A, b_ub=w, bounds=bounds, method="highs")
+                if r.status == 0:
+                    if side > 0 and not np.isfinite(hi[i]):
+                        hi[i] = -r.fun
+                    elif side < 0 and not np.isfinite(lo[i]):
+                        lo[i] = r.fun
+    filled = ~np.isfinite(lo) | ~np.isfinite(hi)
+    lo, hi = np.where(np.isfinite(lo), lo, -fill), np.where(np.isfinite(hi), hi, fill)
+    src = "the problem's state bounds on the bounded components"
+    extent = free & ~filled
+    if extent.any():
+        src += (", and on components " + ", ".join(str(int(i)) for i in np.flatnonzero(extent))
+                + " the extent of the MPC's feasible states (support LPs)")
+    if filled.any():
+        src += (", and on components " + ", ".join(str(int(i)) for i in np.flatnonzero(filled))
+                + f" (unbounded) the largest finite bound {fill:g}")
+    if not finite.size:
+        src = f"the box [-1, 1]^{n} (the problem has no state bound)"
+    return lo, hi, src

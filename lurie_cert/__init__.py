@@ -29,6 +29,7 @@ _LAZY = {
     "BuildResult": "build", "NetworkSynthesis": "build", "synthesize_network": "build",
     "EvaluationReport": "netfile", "DepthBound": "bounds", "BatchResult": "fasteval", "evaluate_batch": "fasteval",
     "PolishResult": "polish",
+    "FeasibleSet": "feasible", "feasible_set": "feasible", "largest_box": "feasible",
 }
 
 

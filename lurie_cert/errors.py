@@ -28,7 +28,7 @@ class DimensionError(InputError):
 
 
 class InfeasibleStateError(LurieCertError, ValueError):
-    """The MPC problem has no feasible input sequence at some state (docs/design-notes.md, "Feasibility")."""
+    """The MPC problem has no feasible input sequence at some state (docs/design-notes.md §9)."""
 
     def __init__(self, message, states=None):
         super().__init__(message)

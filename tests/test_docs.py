@@ -39,7 +39,7 @@ def test_every_design_notes_reference_has_its_section():
     private modules, which it does not render.
     """
     labels = set(re.findall(r"^\(s(\d+)\)=$", (DOCS / "design-notes.md").read_text(), flags=re.M))
-    assert labels == {str(i) for i in range(1, 9)}
+    assert labels == {str(i) for i in range(1, len(labels) + 1)} and len(labels) >= 9
     cited = {}
     for path in (ROOT / "lurie_cert").rglob("*"):
         if path.suffix in (".py", ".c", ".h"):

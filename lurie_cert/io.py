@@ -268,7 +268,7 @@ def load_states(path, n) -> np.ndarray:
         raise DimensionError(f"{path}: states must have {n} columns (the state dimension), found {X.shape[1]}")
     bad = np.flatnonzero(~np.isfinite(X).all(axis=1))
     if bad.size:
-        raise InputError(f"{path}: state on row {bad[0] + 1} is not finite (NaN or inf)")
+        raise InputError(f"{path}: state {bad[0]} (numbered from 0) is not finite (NaN or inf)")
     return X
 
 

@@ -154,8 +154,8 @@ def test_states_with_wrong_number_of_columns(capsys, tmp_path):
     assert "x3.csv" in err
 
 
-@pytest.mark.parametrize("text,needle", [("1,2\nnan,0\n", "row 2 is not finite"),
-                                         ("1,2\n1,inf\n", "row 2 is not finite"),
+@pytest.mark.parametrize("text,needle", [("1,2\nnan,0\n", "state 1 (numbered from 0) is not finite"),
+                                         ("1,2\n1,inf\n", "state 1 (numbered from 0) is not finite"),
                                          ("1,two\n", "non-numeric")])
 def test_states_not_finite_or_not_numeric(capsys, tmp_path, text, needle):
     x = tmp_path / "xs.csv"
@@ -195,7 +195,7 @@ def test_infeasible_states_name_the_rows(capsys, tmp_path):
     out = tmp_path / "U.npy"
     err = _assert_bad_input(capsys, ["evaluate", path, "--states", x, "--exact", "--output", out],
                             "2 of 4 states are infeasible", out)
-    assert "rows 2, 4" in err and "x.csv" in err
+    assert "states 1, 3, numbered from 0" in err and "x.csv" in err and "x = [5, 5]" in err
 
 
 # --------------------------------------------------------------------------

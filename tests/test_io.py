@@ -270,8 +270,8 @@ def test_load_states_forms(tmp_path):
 @pytest.mark.parametrize("text,exc,needle", [
     ("1,2,3\n", DimensionError, "must have 2 columns"),
     ("1,2\n3\n", InputError, "different numbers of columns"),
-    ("1,nan\n", InputError, "row 1 is not finite"),
-    ("1,2\n1,inf\n", InputError, "row 2 is not finite"),
+    ("1,nan\n", InputError, "state 0 (numbered from 0) is not finite"),
+    ("1,2\n1,inf\n", InputError, "state 1 (numbered from 0) is not finite"),
     ("1,abc\n", InputError, "non-numeric"),
     ("\n\n", InputError, "empty"),
 ])

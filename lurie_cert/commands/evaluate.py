@@ -55,10 +55,12 @@ def run(args):
         sol = solve_exact(problem, X)
         if not sol.feasible.all():
             bad = np.flatnonzero(~sol.feasible)
-            rows = ", ".join(str(i + 1) for i in bad[:10]) + (" ..." if bad.size > 10 else "")
+            rows = ", ".join(str(i) for i in bad[:10]) + (" ..." if bad.size > 10 else "")
+            x0 = ", ".join(f"{v:.6g}" for v in X[bad[0]][:8])
             raise InfeasibleStateError(
-                f"{args.states}: {bad.size} of {X.shape[0]} states are infeasible (no input meets the "
-                f"constraints; rows {rows}): {sol.reason[bad[0]]}", states=bad)
+                f"{args.states}: {bad.size} of {X.shape[0]} states are infeasible (no input sequence meets "
+                f"the constraints; states {rows}, numbered from 0; first x = [{x0}]): {sol.reason[bad[0]]}; "
+                f"'lurie-cert feasible-set' computes the feasible states", states=bad)
         m = problem.m
         # u*_0 satisfies the input bounds; the solver's rounding may not (10.000000000000021 for
         # u_max = 10).  Projection onto a convex set containing u*_0 never increases the distance

@@ -133,3 +133,23 @@ def test_feasible_set_cli(tmp_path, capsys):
     data = json.loads(out)
     assert data["status"] == "ok" and data["box"]["state_box"].count(":") == 2
     assert "[polytope]" in (tmp_path / "region.toml").read_text()
+
+
+def test_self_check_refines_a_reference_less_accurate_than_the_answer():
+    """The build's self-check compares against a reference refined on its active set: a reference
+    off by 1e-10 must not make a certified answer look unsound, and a wrong answer still fails."""
+    from lurie_cert.build import _Reference
+    from lurie_cert.mpc import as_qp
+
+    p = _problem()
+    X = np.array([[0.5, 0.3], [-0.2, 0.9], [0.0, -0.4]])
+    sol = solve_exact(p, X)
+    U = np.asarray(sol.u)
+    noisy = U + 1e-10 * np.random.default_rng(0).standard_normal(U.shape)
+    ref = _Reference(as_qp(p), X, noisy)
+    err = ref.error(U[:, :1], np.full(3, 1e-13))
+    assert np.all(err <= 1e-13) and ref.refined.all()
+    wrong = U[:, :1] + 1e-6
+    ref2 = _Reference(as_qp(p), X, noisy)
+    assert np.all(ref2.error(wrong, np.full(3, 1e-9)) > 1e-9)
+    assert "state 0 x = [" in ref2.describe(wrong, np.full(3, 1e-9))

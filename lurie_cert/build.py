@@ -497,6 +497,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     say(f"build: exact MPC at {X.shape[0] + n_cache} sampled states")
     sol = solve_exact(qp, X)
     feasible_info = None
+    kept_vertices = None
     if feasible_part:
         feas = np.asarray(sol.feasible)
         n_vert = X.shape[0] - int(check_samples)
@@ -506,6 +507,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
                                  "that meets its constraints anywhere in it ('lurie-cert feasible-set' "
                                  "computes the feasible states' region)")
         say(f"build: {int(feas.sum())} of {feas.size} sampled states are feasible; building over them")
+        kept_vertices = int(feas[:n_vert].sum())
         X, sol = X[feas], solve_exact(qp, X[feas])
         feasible_info = {"feasible_fraction": frac,
                          "feasible_fraction_scope": f"measured on {int(check_samples)} random states of the box",
@@ -578,8 +580,8 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
             ok_rows.append((row, cand, res, err))
         return row["work"] if row["uncertified"] == 0 else np.inf
 
-    n_vert = vertices.shape[0]
-    measure_rows = np.arange(n_vert, n_vert + min(int(check_samples), 1000))
+    n_vert = vertices.shape[0] if kept_vertices is None else kept_vertices
+    measure_rows = np.arange(n_vert, min(X.shape[0], n_vert + min(int(check_samples), 1000)))
     if measure_rows.size == 0:
         measure_rows = np.arange(X.shape[0])
     say(f"build: measuring the work of each candidate on {measure_rows.size} sampled states")

@@ -51,7 +51,15 @@ def lp_violation(qp, x):
 
 
 def reference(qp, x):
-    """``(u*, ok)``: DAQP's solution refined on its active set (None if DAQP finds none)."""
+    """u*, from DAQP's active set completed and refined here (None where no verified optimum is found).
+
+    DAQP solves to its own tolerance (a row may be violated by 1e-9), so its
+    active set is the start of a small primal-dual active-set iteration: the
+    equality-constrained QP of the set is solved, with two refinement steps
+    whose residuals are in extended precision, violated rows join the set and
+    rows with a negative multiplier leave it, until the point is feasible to
+    1e-12 and its multipliers are non-negative: the KKT conditions, checked.
+    """
     from ctypes import c_int
 
     H, F, G = (np.array(a, dtype=float) for a in (qp.H, qp.F, qp.G))
@@ -64,23 +72,31 @@ def reference(qp, x):
                                   np.zeros(nu + c, dtype=c_int))
     if flag != 1:
         return None
-    lam = np.asarray(info["lam"])[nu:]
-    A = np.flatnonzero(lam > 0)
-    if A.size and np.linalg.matrix_rank(G[A]) < A.size:
-        return np.asarray(u)  # degenerate: DAQP's own point
-    K = np.block([[2 * H, G[A].T], [G[A], np.zeros((A.size, A.size))]])
-    rhs = np.r_[-2 * F @ x, b[A]]
-    z = np.linalg.solve(K, rhs)
+    scale = max(1.0, np.abs(b).max())
+    A = set(np.flatnonzero(np.asarray(info["lam"])[nu:] > 0).tolist())
     ld = np.longdouble
-    for _ in range(3):
-        zl = z.astype(ld)
-        top = -2 * (F.astype(ld) @ x.astype(ld)) - 2 * (H.astype(ld) @ zl[:nu]) - G[A].T.astype(ld) @ zl[nu:]
-        bot = b[A].astype(ld) - G[A].astype(ld) @ zl[:nu]
-        z = z + np.linalg.solve(K, np.asarray(np.r_[top, bot], dtype=float))
-    ur, lr = z[:nu], z[nu:]
-    if np.all(b - G @ ur >= -1e-9 * max(1.0, np.abs(b).max())) and np.all(lr >= -1e-9):
-        return ur
-    return np.asarray(u)
+    for _ in range(20):
+        Ai = np.array(sorted(A), dtype=int)
+        if Ai.size and np.linalg.matrix_rank(G[Ai]) < Ai.size:
+            return None  # dependent active rows: no unique multipliers to check
+        K = np.block([[2 * H, G[Ai].T], [G[Ai], np.zeros((Ai.size, Ai.size))]])
+        z = np.linalg.solve(K, np.r_[-2 * F @ x, b[Ai]])
+        for _ in range(2):
+            zl = z.astype(ld)
+            top = -2 * (F.astype(ld) @ x.astype(ld)) - 2 * (H.astype(ld) @ zl[:nu]) - G[Ai].T.astype(ld) @ zl[nu:]
+            bot = b[Ai].astype(ld) - G[Ai].astype(ld) @ zl[:nu]
+            z = z + np.linalg.solve(K, np.asarray(np.r_[top, bot], dtype=float))
+        ur, lr = z[:nu], z[nu:]
+        slack = b - G @ ur
+        viol = [int(i) for i in np.flatnonzero(slack < -1e-12 * scale) if i not in A]
+        neg = [int(Ai[k]) for k in np.flatnonzero(lr < -1e-12 * max(1.0, np.abs(lr).max(initial=0)))]
+        if not viol and not neg:
+            return ur
+        if viol:
+            A.add(viol[int(np.argmin(slack[viol]))])
+        else:
+            A.discard(neg[0])
+    return None
 
 
 # --------------------------------------------------------------------------

@@ -112,7 +112,7 @@ def render(totals, rows, afti, problems):
              "residuals), feasibility by HiGHS; neither is the toolbox's own exact path.", "",
              "## Adversarial search", "",
              "Random problems (input-bounded, state-constrained, single-input parallel rows, raw QPs with "
-             "duplicate and nearly parallel rows), states at the feasibility boundary (bisection), near "
+             "duplicate and nearly parallel rows, general random QPs), states at the feasibility boundary (bisection), near "
              "active-set changes, random and far outside the build box (x10, x1000); each state in float64 "
              "and float32, C kernel and numpy.", "",
              "| problems built | refused | evaluations | of infeasible states | states checked against DAQP "

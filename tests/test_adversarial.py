@@ -102,7 +102,26 @@ def reference(qp, x):
 # --------------------------------------------------------------------------
 # random problems
 # --------------------------------------------------------------------------
+def random_qp(rng):
+    """A raw QP with general state-dependent rows, some exactly zero, doubled or nearly parallel."""
+    n, nu = int(rng.integers(2, 5)), int(rng.integers(2, 7))
+    c = int(rng.integers(nu, 3 * nu + 2))
+    M = rng.standard_normal((nu, nu))
+    H = M @ M.T + 0.1 * np.eye(nu)
+    F = rng.standard_normal((nu, n))
+    G = rng.standard_normal((c, nu))
+    G[-1] = -2.0 * G[0]                  # an exact opposite pair (merges)
+    G[-2] = G[1] * (1 + 1e-13)           # nearly parallel to row 1 (must not merge)
+    if rng.random() < 0.5:
+        G[-3] = 0.0                      # a row no input moves
+    S = rng.standard_normal((c, n)) * (rng.random((c, 1)) < 0.6)
+    w = rng.uniform(0.2, 2, c)
+    return QP.from_arrays(H, F, G, S, w, m=1)
+
+
 def random_problem(rng, kind):
+    if kind == "general":
+        return random_qp(rng)
     n = int(rng.integers(2, 5))
     m = int(rng.integers(1, 3)) if kind != "parallel" else 1
     N = int(rng.integers(3, 9))
@@ -197,10 +216,10 @@ def check(qp, res, X, tol_ref=1e-13):
     return false_feasible, unsound, checked
 
 
-KINDS = ["input", "state", "state", "parallel", "degenerate"]
+KINDS = ["input", "state", "state", "parallel", "degenerate", "general"]
 
 
-@pytest.mark.parametrize("seed", range(10))
+@pytest.mark.parametrize("seed", range(12))
 def test_no_false_bound_on_random_problems(seed):
     rng = np.random.default_rng(1000 + seed)
     kind = KINDS[seed % len(KINDS)]
@@ -210,7 +229,7 @@ def test_no_false_bound_on_random_problems(seed):
     box = 0.2
     try:
         built = build_network(problem, tol=TOL, box_lo=np.full(n, -box), box_hi=np.full(n, box),
-                              check_samples=150, cache_samples=300, seed=seed).built
+                              check_samples=150, cache_samples=300, seed=seed, feasible_part=True).built
     except LurieCertError as exc:  # a refusal is not a false certificate; say why in the log
         pytest.skip(f"build refused ({kind}): {exc}")
     X = adversarial_states(qp, rng, box)

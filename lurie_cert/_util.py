@@ -3,6 +3,7 @@
 * :func:`readonly` freezes arrays held by result objects;
 * :func:`check_shape` raises the one error style for a wrong shape;
 * :func:`check_choice` validates an option by name (the error lists the allowed values);
+* :func:`format_state` writes a state's coordinates into a message;
 * :func:`jsonable` turns results into strict JSON data, with one
   convention: arrays become nested lists, NaN becomes ``None`` (no value),
   and infinities become the strings ``"inf"`` and ``"-inf"`` (an infinite
@@ -18,6 +19,12 @@ import numpy as np
 from .errors import DimensionError, InputError
 
 __all__: list[str] = []
+
+
+def format_state(x, k=8) -> str:
+    """``[x0, x1, ...]`` for a message: the first ``k`` coordinates, 6 significant digits."""
+    x = np.asarray(x, dtype=float).reshape(-1)
+    return "[" + ", ".join(f"{v:.6g}" for v in x[:k]) + (", ..." if x.size > k else "") + "]"
 
 
 def readonly(*arrays) -> np.ndarray | tuple:

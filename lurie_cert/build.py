@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ._util import check_choice
+from ._util import check_choice, format_state
 from .bounds import apriori_depth, box_vertices
 from .errors import InfeasibleStateError, InputError, NotCertifiable
 from .netfile import BuiltNetwork, PolishSchedule
@@ -518,10 +518,9 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
             Xc, Vc = Xc[np.asarray(csol.feasible)], Vc[np.asarray(csol.feasible)]
     elif not np.all(sol.feasible):
         bad = np.flatnonzero(~np.asarray(sol.feasible))
-        x0 = ", ".join(f"{v:.6g}" for v in X[bad[0]][:8])
         raise InfeasibleStateError(
             f"{bad.size} of {X.shape[0]} sampled states of the box are infeasible (the MPC has no input "
-            f"sequence that meets its constraints there), first: state {bad[0]} (0-based) x = [{x0}]; use "
+            f"sequence that meets its constraints there), first: state {bad[0]} (0-based) x = {format_state(X[bad[0]])}; use "
             f"--feasible-part to build over the feasible part of the box, or 'lurie-cert feasible-set' to "
             f"find a region of feasible states", states=bad)
     U_star = _Reference(qp, X, sol.u)

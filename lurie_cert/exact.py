@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _qp
-from ._util import jsonable
+from ._util import format_state, jsonable
 from .errors import DimensionError, InfeasibleStateError, InputError, SolverFailure
 from .mpc import as_qp
 
@@ -234,7 +234,7 @@ def solve_exact(qp, X, *, raise_infeasible=False) -> ExactSolution:
         bad = np.flatnonzero(~feas)
         raise InfeasibleStateError(
             f"{bad.size} of {batch} states are infeasible (the MPC has no input sequence that meets its "
-            f"constraints there), first: state {bad[0]} (0-based) x = {_coords(X[bad[0]])} "
+            f"constraints there), first: state {bad[0]} (0-based) x = {format_state(X[bad[0]])} "
             f"({reasons[bad[0]]})", states=bad)
     sol = ExactSolution(U, LAM, feas, tuple(reasons), res_all, qp.m)
     for a in (U, LAM, feas, res_all):
@@ -261,13 +261,6 @@ def fixed_point(net, X, *, raise_infeasible=True) -> tuple[np.ndarray, np.ndarra
     V = S @ np.asarray(net.D).T + net.zeta(X)
     V[~np.asarray(sol.feasible)] = np.nan
     return V, np.asarray(sol.u), sol
-
-
-def _coords(x, k=8) -> str:
-    """A state's coordinates for a message (the first ``k``)."""
-    x = np.asarray(x, dtype=float).reshape(-1)
-    more = ", ..." if x.size > k else ""
-    return "[" + ", ".join(f"{v:.6g}" for v in x[:k]) + more + "]"
 
 
 def min_violation(qp, X) -> np.ndarray:

@@ -87,7 +87,7 @@ def test_fallback_exact_writes_every_state(built_file, tmp_path, capsys):
     status = np.array(rep["status"])
     assert set(status[~feas]) == {"infeasible"}
     assert set(status[feas]) <= {"certified", "polished", "fallback_exact"}
-    assert all(b is None for b, f in zip(rep["bound"], feas) if not f)
+    assert all(b == "inf" for b, f in zip(rep["bound"], feas) if not f)
     first = int(np.flatnonzero(~feas)[0])
     assert f"state {first} (0-based)" in data["reason"]
 

@@ -2,6 +2,7 @@
 
 import numpy as np
 
+from .._util import format_state
 from ..errors import InfeasibleStateError, InputError
 from ..io import load_problem, load_states, npz_has_format, save_array
 from ..network import implicit_network, unroll
@@ -56,10 +57,9 @@ def run(args):
         if not sol.feasible.all():
             bad = np.flatnonzero(~sol.feasible)
             rows = ", ".join(str(i) for i in bad[:10]) + (" ..." if bad.size > 10 else "")
-            x0 = ", ".join(f"{v:.6g}" for v in X[bad[0]][:8])
             raise InfeasibleStateError(
                 f"{args.states}: {bad.size} of {X.shape[0]} states are infeasible (no input sequence meets "
-                f"the constraints; states {rows}, numbered from 0; first x = [{x0}]): {sol.reason[bad[0]]}; "
+                f"the constraints; states {rows}, numbered from 0; first x = {format_state(X[bad[0]])}): {sol.reason[bad[0]]}; "
                 f"'lurie-cert feasible-set' computes the feasible states", states=bad)
         m = problem.m
         # u*_0 satisfies the input bounds; the solver's rounding may not (10.000000000000021 for

@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._util import format_state, jsonable
 from ..errors import InputError
 from ..io import atomic_write, load_states, save_array
 from . import Outcome
@@ -62,7 +63,7 @@ def write_report(path, result, method, status=None):
     or cap), 1 polished, 2 exact fallback, 3 none (infeasible); ``status``
     per state: an index into ``STATUSES`` (default: from ``method`` and the
     bound).  An infinite bound is written ``inf`` in the .csv and ``null``
-    in the .json (strict JSON has no infinity).
+    in the .json (the package's JSON convention, :func:`lurie_cert._util.jsonable`).
     """
     path = Path(path)
     idx = np.arange(result.layers.size)
@@ -79,7 +80,7 @@ def write_report(path, result, method, status=None):
                              f"{int(row[4])},{STATUSES[int(row[5])]}\n")
     else:
         doc = {"layers": result.layers.tolist(),
-               "bound": [b if np.isfinite(b) else None for b in result.bound.tolist()],
+               "bound": jsonable(np.asarray(result.bound)),
                "method": [_METHODS[int(k)] for k in method],
                "status": [STATUSES[int(k)] for k in status],
                "inside_region": result.inside.tolist()}
@@ -165,13 +166,13 @@ def run_network(args):
     if n_uncert:
         first = int(np.flatnonzero(uncert)[0])
         reasons.append(f"{n_uncert} of {X.shape[0]} states have no certified bound within tol {tol_used:g}, "
-                       f"first: state {first} (0-based) x = {_coords(X[first])} (use --fallback exact to "
+                       f"first: state {first} (0-based) x = {format_state(X[first])} (use --fallback exact to "
                        f"solve them exactly)")
     if n_infeas:
         first = int(np.flatnonzero(infeasible)[0])
         reasons.append(f"{n_infeas} of {X.shape[0]} states are infeasible: the MPC has no input sequence "
                        f"that meets its constraints there (their output is NaN, their bound inf), first: "
-                       f"state {first} (0-based) x = {_coords(X[first])}; 'lurie-cert feasible-set' "
+                       f"state {first} (0-based) x = {format_state(X[first])}; 'lurie-cert feasible-set' "
                        f"computes the feasible states' region")
     if reasons:
         data["status"] = "uncertified" if n_uncert else "infeasible"
@@ -187,7 +188,7 @@ def run_network(args):
         save_array(args.output, U)
         data["output"] = args.output
     else:
-        data["u"] = [[v if np.isfinite(v) else None for v in row] for row in U.tolist()]
+        data["u"] = jsonable(U)  # NaN (infeasible states) as null
     if args.report:
         write_report(args.report, _Report(res.layers, bound, res.inside), method, status)
         data["report"] = args.report
@@ -197,11 +198,6 @@ def run_network(args):
 class _Report:
     def __init__(self, layers, bound, inside):
         self.layers, self.bound, self.inside = layers, bound, inside
-
-
-def _coords(x, k=8):
-    x = np.asarray(x, dtype=float).reshape(-1)
-    return "[" + ", ".join(f"{v:.6g}" for v in x[:k]) + (", ..." if x.size > k else "") + "]"
 
 
 def _first_box(built):

@@ -21,7 +21,7 @@ from .errors import DimensionError, InputError
 __all__: list[str] = []
 
 
-def format_state(x, k=8) -> str:
+def format_state(x, *, k=8) -> str:
     """``[x0, x1, ...]`` for a message: the first ``k`` coordinates, 6 significant digits."""
     x = np.asarray(x, dtype=float).reshape(-1)
     return "[" + ", ".join(f"{v:.6g}" for v in x[:k]) + (", ..." if x.size > k else "") + "]"

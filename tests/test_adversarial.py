@@ -105,7 +105,7 @@ def reference(qp, x):
 def random_qp(rng):
     """A raw QP with general state-dependent rows, some exactly zero, doubled or nearly parallel."""
     n, nu = int(rng.integers(2, 5)), int(rng.integers(2, 7))
-    c = int(rng.integers(nu, 3 * nu + 2))
+    c = max(3, int(rng.integers(nu, 3 * nu + 2)))
     M = rng.standard_normal((nu, nu))
     H = M @ M.T + 0.1 * np.eye(nu)
     F = rng.standard_normal((nu, n))

@@ -30,14 +30,18 @@
  * c/(1-rate) ||T(w) - w||_P, which holds for any w (Banach).
  *
  * No dynamic memory: work arrays are variable-length arrays on the stack.
- * Compiled on first use by lurie_cert.fasteval.  The file includes itself
- * twice (double, float) to share one body; compile it by absolute path.
+ * Compiled at install time through _kernel_ext.c (setup.py), loaded by
+ * lurie_cert.fasteval.  The file includes itself twice (double, float) to
+ * share one body.
  */
 #ifndef LC_BODY
 #define LC_BODY
 #include "_polish_core.h"
 
 #define LC_INLINE static inline __attribute__((always_inline))
+#ifndef LC_CLONES   /* SIMD variants of the batch entry points (_kernel_ext.c), else plain code */
+#define LC_CLONES
+#endif
 
 #define REAL double
 #define SUF(x) x##_f64
@@ -48,7 +52,7 @@
 #define LW LW64
 #define LC_SQRT sqrt
 #define LC_INT int64_t
-#include __FILE__
+#include "_kernel.c"  /* itself: a quoted include is found beside the including file */
 #undef REAL
 #undef SUF
 #undef LC_F32
@@ -65,7 +69,7 @@
 #define LW LW32
 #define LC_SQRT sqrtf
 #define LC_INT int32_t
-#include __FILE__
+#include "_kernel.c"
 #undef REAL
 #undef SUF
 #undef LC_F32
@@ -73,7 +77,7 @@
 #undef LC_SQRT
 #undef LC_INT
 
-int lc_abi_version(void) { return 6; }
+int lc_abi_version(void) { return LC_ABI_VERSION; }
 
 /* The one-state path of the C export (lc_eval_one), over a batch: a scalar reference. */
 int64_t lc_eval_scalar(const lc_dims *d, const lc_weights *w, const double *X, const uint8_t *inside,
@@ -346,7 +350,7 @@ LC_INLINE void SUF(lc_run)(const lc_dims *d, const lc_weights *w, const int p, c
 }
 
 /* Evaluate the N states of X (N x n, double): U (N x m), layers, bound, polished, solves. */
-int64_t SUF(lc_eval)(const lc_dims *d, const lc_weights *w, const double *X, const uint8_t *inside,
+LC_CLONES int64_t SUF(lc_eval)(const lc_dims *d, const lc_weights *w, const double *X, const uint8_t *inside,
                      double *U, int32_t *layers, double *bound, uint8_t *polished, int32_t *solves)
 {
     switch (d->p) {   /* constant unit counts let the compiler unroll the unit loops */

@@ -14,6 +14,10 @@
 #include <stdint.h>
 #include <stddef.h>
 
+/* The one definition of the kernel's ABI: bump it whenever lc_dims, lc_weights or an entry
+ * point changes (lurie_cert/_kernel_build.py reads it; the loader refuses a kernel built for another). */
+#define LC_ABI_VERSION 6
+
 typedef struct {
     int64_t N;        /* states */
     int n, p, m, nu, ng;  /* state dim, units, inputs, decision variables, general units */

@@ -2,7 +2,8 @@
 
 One base class, :class:`LurieCertError`, and a few subclasses of the right
 builtins.  The CLI maps :class:`InputError` (and its subclasses) to exit
-code 2 and :class:`NotCertifiable` to exit code 1.
+code 2, :class:`NotCertifiable` to exit code 1 and :class:`EnvironmentFailure`
+(the machine, not the input: e.g. no compiled kernel) to exit code 3.
 """
 
 __all__ = [
@@ -12,6 +13,10 @@ __all__ = [
     "InfeasibleStateError",
     "SolverFailure",
     "NotCertifiable",
+    "EnvironmentFailure",
+    "KernelUnavailable",
+    "NotStraddling",
+    "StateDependentThresholds",
 ]
 
 
@@ -45,3 +50,24 @@ class NotCertifiable(LurieCertError):
     def __init__(self, reason):
         super().__init__(reason)
         self.reason = reason
+
+
+class EnvironmentFailure(LurieCertError, RuntimeError):
+    """The environment cannot do what was asked (a missing or broken installed part), not bad input."""
+
+    def __init__(self, reason):
+        super().__init__(reason)
+        self.reason = reason
+
+
+class KernelUnavailable(EnvironmentFailure):
+    """The compiled evaluation kernel cannot be loaded; ``reason`` says why and what to do."""
+
+
+class NotStraddling(InputError):
+    """The input bounds exclude 0: the origin is not an equilibrium of the closed loop."""
+
+
+class StateDependentThresholds(NotCertifiable):
+    """The network's thresholds depend on the state (state constraints): the closed-loop
+    certificate does not cover the problem; ``reason`` says why."""

@@ -24,25 +24,17 @@ reported so.  Two more points, so that every reported bound really holds:
 
 The numpy backend is the reference; the C kernel runs the same steps.
 
-Backends: a small C kernel (``_kernel.c``) compiled on first use with the
-system C compiler (``$CC``, ``cc`` or ``gcc``) into a cache directory
-(``$LURIE_CERT_CACHE``, else ``$XDG_CACHE_HOME/lurie-cert``, else
-``~/.cache/lurie-cert``) and called through ctypes, one state at a time,
-over chunks run on a thread pool (ctypes releases the GIL); a numpy
-fallback when no compiler works (or ``LURIE_CERT_NO_KERNEL=1``).
+Backends: a small C kernel (``_kernel.c``), compiled when the package is
+built and loaded by :mod:`lurie_cert.kernel`, called through ctypes over
+chunks of states run on a thread pool (ctypes releases the GIL); the numpy
+reference when the kernel cannot be loaded (the result's ``backend_reason``
+says why) or ``LURIE_CERT_NO_KERNEL=1``.
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import platform
-import shutil
-import subprocess
-import sys
-import tempfile
-import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,12 +43,11 @@ import numpy as np
 
 from .bounds import _sqrtm_psd, input_error_gains
 from ._util import check_choice, jsonable
-from .errors import InputError
+from .errors import InputError, KernelUnavailable
 
 __all__ = ["BatchResult", "evaluate_batch", "kernel_status", "float32_error_effect", "BACKENDS"]
 
 BACKENDS = ("auto", "c", "numpy", "c-scalar")
-_ABI = 6
 _CHUNK = 65536
 
 
@@ -72,8 +63,9 @@ class BatchResult:
     inside : (batch,) bool, state in the certified region
     polished : (batch,) bool, certified by the verified polish
     solves : (batch,) int32, active-set solves spent by the polish
-    backend : "c" or "numpy"
+    backend : "c", "c-scalar" or "numpy"
     dtype : "float64" or "float32"
+    backend_reason : why the numpy backend ran although the kernel was allowed (None otherwise)
     """
 
     U: np.ndarray
@@ -84,6 +76,7 @@ class BatchResult:
     solves: np.ndarray
     backend: str
     dtype: str
+    backend_reason: str | None = None
 
     def uncertified(self, tol) -> np.ndarray:
         """States whose bound is above ``tol``."""
@@ -100,133 +93,28 @@ class BatchResult:
         """Strict-JSON data (an infinite bound is "inf")."""
         return jsonable({"U": self.U, "layers": self.layers, "bound": self.bound, "inside": self.inside,
                          "polished": self.polished, "solves": self.solves, "backend": self.backend,
-                         "dtype": self.dtype})
+                         "dtype": self.dtype, "backend_reason": self.backend_reason})
 
 
 # --------------------------------------------------------------------------
-# the compiled kernel
+# the compiled kernel (lurie_cert.kernel: found, checked and loaded there)
 # --------------------------------------------------------------------------
-
-class _Dims(ctypes.Structure):
-    _fields_ = [("N", ctypes.c_int64), ("n", ctypes.c_int), ("p", ctypes.c_int),
-                ("m", ctypes.c_int), ("nu", ctypes.c_int), ("ng", ctypes.c_int),
-                ("depth", ctypes.c_int), ("early", ctypes.c_int),
-                ("kzero", ctypes.c_int), ("const_thr", ctypes.c_int), ("certified", ctypes.c_int),
-                ("pfirst", ctypes.c_int), ("pevery", ctypes.c_int), ("psteps", ctypes.c_int),
-                ("factor", ctypes.c_double), ("factor1", ctypes.c_double),
-                ("tol", ctypes.c_double), ("eb", ctypes.c_double), ("cheap", ctypes.c_double),
-                ("inv_sqrt_lam", ctypes.c_double), ("h_first", ctypes.c_double),
-                ("gamma", ctypes.c_double), ("nH", ctypes.c_double), ("nF", ctypes.c_double),
-                ("nG", ctypes.c_double), ("tri_fac", ctypes.c_double), ("dM", ctypes.c_double),
-                ("lam_max_M", ctypes.c_double), ("cwords", ctypes.c_int), ("csize", ctypes.c_int),
-                ("cper", ctypes.c_int)]
-
-
-_WEIGHTS = ("A1", "B1", "C1", "c0", "L", "lo0", "lox", "hi0", "hix", "Yf", "WfT", "A1d", "B1d",
-            "C1d", "c0d", "Rd", "M", "D", "Zx", "z0", "H", "F", "g", "gnorm", "loxa", "hixa", "var",
-            "gen", "has_lower", "snap_hi", "snap_lo", "var_lo", "var_hi", "first_lo", "first_hi", "Ld", "LH", "sqrt_Mii",
-            "ckeys", "ctable", "clists", "csets", "claw_off", "claw", "ccert_off", "ccert")
-
-
-class _Weights(ctypes.Structure):
-    _fields_ = [(k, ctypes.c_void_p) for k in _WEIGHTS]
-
-
-_LOCK = threading.Lock()
-_STATE = {"lib": None, "error": None, "path": None, "tried": False}
-_FLAGS = (["-O3", "-march=native", "-ffp-contract=fast"], ["-O3", "-ffp-contract=fast"])
-_STD = "-std=gnu99"  # GCC vector extensions
-
-
-def _cache_dir():
-    env = os.environ.get("LURIE_CERT_CACHE")
-    if env:
-        return Path(env)
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    base = Path(xdg) if xdg else Path.home() / ".cache"
-    return base / "lurie-cert"
-
-
-def _cpu_model():
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith(("model name", "flags")):
-                    return line
-    except OSError:
-        pass
-    return platform.processor()
-
-
-def _compile(src, cc, out_dir):
-    """Compile ``src`` into ``out_dir``; returns the library path (cached by content)."""
-    errors = []
-    for flags in _FLAGS:
-        # the key covers the kernel and the header it includes (the one-state core)
-        body = src.read_bytes() + src.with_name("_polish_core.h").read_bytes()
-        key = hashlib.sha256(body + repr((cc, flags, platform.machine(), _cpu_model())).encode()).hexdigest()[:16]
-        lib = out_dir / f"lurie_kernel_{key}.so"
-        if lib.exists():
-            return lib
-        out_dir.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=out_dir, suffix=".so")
-        os.close(fd)
-        if not os.environ.get("LURIE_CERT_QUIET_COMPILE"):
-            print(f"lurie-cert: compiling the evaluation kernel into {out_dir} (once per machine)",
-                  file=sys.stderr, flush=True)
-        try:
-            proc = subprocess.run([cc, *flags, _STD, "-shared", "-fPIC", str(src.resolve()),
-                                   "-o", tmp, "-lm"], capture_output=True, text=True, timeout=120)
-            if proc.returncode == 0:
-                os.replace(tmp, lib)
-                return lib
-            errors.append(proc.stderr.strip().splitlines()[-1] if proc.stderr.strip() else "failed")
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-    raise OSError("; ".join(errors))
-
 
 def _load_kernel():
-    """The ctypes library, or None (the reason is in :func:`kernel_status`)."""
-    with _LOCK:
-        if _STATE["tried"]:
-            return _STATE["lib"]
-        _STATE["tried"] = True
-        if os.environ.get("LURIE_CERT_NO_KERNEL"):
-            _STATE["error"] = "disabled by LURIE_CERT_NO_KERNEL"
-            return None
-        cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
-        if not cc:
-            _STATE["error"] = "no C compiler found (set CC)"
-            return None
-        src = Path(__file__).with_name("_kernel.c")
-        lib_path = None
-        for out_dir in (_cache_dir(), Path(tempfile.gettempdir()) / f"lurie-cert-{os.getuid()}"):
-            try:
-                lib_path = _compile(src, cc, out_dir)
-                break
-            except (OSError, subprocess.SubprocessError) as exc:
-                _STATE["error"] = f"compiling the kernel failed: {exc}"
-        if lib_path is None:
-            return None
-        try:
-            lib = ctypes.CDLL(str(lib_path))
-            if lib.lc_abi_version() != _ABI:
-                raise OSError(f"kernel ABI {lib.lc_abi_version()} != {_ABI}")
-        except (OSError, AttributeError) as exc:
-            _STATE["error"] = f"loading the kernel failed: {exc}"
-            return None
-        for name in ("lc_eval_f64", "lc_eval_f32", "lc_eval_scalar"):
-            getattr(lib, name).restype = ctypes.c_int64
-        _STATE.update(lib=lib, path=str(lib_path), error=None)
-        return lib
+    """The kernel library, or None when it cannot be loaded (the reason is in :func:`kernel_status`)."""
+    from .kernel import load_kernel
+
+    try:
+        return load_kernel()
+    except KernelUnavailable:
+        return None
 
 
 def kernel_status() -> dict:
-    """``{"available": bool, "path": str | None, "reason": str | None}``."""
-    lib = _load_kernel()
-    return {"available": lib is not None, "path": _STATE["path"], "reason": _STATE["error"]}
+    """``{"available": bool, "path": str | None, "reason": str | None, ...}`` (:func:`lurie_cert.kernel.kernel_status`)."""
+    from .kernel import kernel_status as status
+
+    return status()
 
 
 # --------------------------------------------------------------------------
@@ -291,7 +179,8 @@ def evaluate_batch(built, X, *, tol=None, early_exit=True, dtype=np.float64, chu
     threads : int, optional
         Worker threads for the C kernel (default: the usable cores).
     backend : {"auto", "c", "numpy", "c-scalar"}
-        ``"c"`` raises if the kernel cannot be built; ``"c-scalar"`` runs the
+        ``"c"`` raises :class:`~lurie_cert.errors.KernelUnavailable` if the
+        kernel cannot be loaded; ``"c-scalar"`` runs the
         one-state C code of the C export (float64), as a reference.
     polish : bool
         Use the file's polish schedule (``False``: layers only).
@@ -303,9 +192,17 @@ def evaluate_batch(built, X, *, tol=None, early_exit=True, dtype=np.float64, chu
     X, tol, dtype = _iv(built, X, tol, dtype, backend)
     chunk = max(1, int(chunk))
     inside = built.in_region(X)
-    lib = None if backend == "numpy" else _load_kernel()
-    if backend in ("c", "c-scalar") and lib is None:
-        raise InputError(f"the C kernel is not available: {_STATE['error']}")
+    lib, reason = None, None
+    if backend != "numpy":
+        from .kernel import load_kernel
+
+        try:
+            lib = load_kernel()
+        except KernelUnavailable as exc:
+            if backend in ("c", "c-scalar"):
+                raise KernelUnavailable(f"backend {backend!r} asked for, but the C kernel is not available: "
+                                        f"{exc.reason}") from None
+            reason = exc.reason
     N = X.shape[0]
     U = np.empty((N, built.m))
     layers = np.empty(N, dtype=np.int32)
@@ -319,7 +216,8 @@ def evaluate_batch(built, X, *, tol=None, early_exit=True, dtype=np.float64, chu
             sl = slice(start, start + chunk)
             U[sl], layers[sl], bound[sl], polished[sl], solves[sl] = _numpy_chunk(
                 built, const, X[sl], inside[sl], tol, early_exit, dtype, steps)
-        return BatchResult(U, layers, bound, inside, polished.astype(bool), solves, "numpy", dtype.name)
+        return BatchResult(U, layers, bound, inside, polished.astype(bool), solves, "numpy", dtype.name,
+                           backend_reason=reason)
     if backend == "c-scalar" and dtype != np.float64:
         raise InputError("the scalar C path (that of the C export) runs in float64 only")
     _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads, steps,
@@ -355,7 +253,7 @@ def _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads
 
     f64, i32 = np.float64, np.int32
     gen = pol.gen.astype(i32) if pol.gen.size else np.zeros(1, dtype=i32)
-    w = _Weights(
+    w = _struct("lc_weights", dict(
         A1=arr(const["A1"], real), B1=arr(const["B1"], real), C1=arr(const["C1"], real),
         c0=arr(const["c0"], real), L=arr(Lc, real),
         lo0=arr(net.lo0, f64), lox=arr(net.lox, f64), hi0=arr(net.hi0, f64), hix=arr(net.hix, f64),
@@ -368,7 +266,7 @@ def _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads
         has_lower=arr(pol.has_lower, i32), snap_hi=arr(pol.snap_hi, f64), snap_lo=arr(pol.snap_lo, f64),
         var_lo=arr(pol.var_lo, f64), var_hi=arr(pol.var_hi, f64),
         first_lo=arr(pol.first_lo, f64), first_hi=arr(pol.first_hi, f64), Ld=arr(Lc, f64), LH=arr(pol.LH, f64), sqrt_Mii=arr(pol.sqrt_Mii, f64),
-        **_cache_pointers(built.cache, arr))
+        **_cache_pointers(built.cache, arr)))
     ins = np.ascontiguousarray(inside.astype(np.uint8))
     fn = lib.lc_eval_scalar if scalar else (lib.lc_eval_f32 if real is np.float32 else lib.lc_eval_f64)
     nH, nF, nG = pol.norms
@@ -377,16 +275,17 @@ def _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads
     def ptr(a):
         return a.ctypes.data_as(ctypes.c_void_p)
 
+    fixed = dict(n=n, p=p, m=m, nu=nu, ng=int(pol.gen.size), depth=int(built.depth), early=int(bool(early_exit)),
+                 kzero=int(const["kzero"]), const_thr=int(const["const_thr"]), certified=int(built.certified),
+                 pfirst=int(sched.first), pevery=int(sched.every), psteps=int(steps),
+                 factor=const["factor"], factor1=const["factor1"], tol=tol,
+                 eb=float(built.error_bound) if built.certified else np.inf, cheap=cheap,
+                 inv_sqrt_lam=pol.inv_sqrt_lam, h_first=pol.h_first, gamma=pol.gamma, nH=nH, nF=nF, nG=nG,
+                 tri_fac=pol.tri_fac, dM=pol.dM, lam_max_M=pol.lam_max_M, **_cache_dims(built.cache))
+
     def run(start):
         stop = min(start + chunk, X.shape[0])
-        dims = _Dims(stop - start, n, p, m, nu, int(pol.gen.size), int(built.depth), int(bool(early_exit)),
-                     int(const["kzero"]), int(const["const_thr"]), int(built.certified),
-                     int(sched.first), int(sched.every), int(steps),
-                     const["factor"], const["factor1"], tol,
-                     float(built.error_bound) if built.certified else np.inf, cheap,
-                     pol.inv_sqrt_lam, pol.h_first, pol.gamma, nH, nF, nG, pol.tri_fac, pol.dM,
-                     pol.lam_max_M,
-                     *_cache_dims(built.cache))
+        dims = _struct("lc_dims", dict(fixed, N=stop - start))
         fn(ctypes.byref(dims), ctypes.byref(w), ptr(X[start:stop]), ptr(ins[start:stop]),
            ptr(U[start:stop]), ptr(layers[start:stop]), ptr(bound[start:stop]), ptr(polished[start:stop]),
            ptr(solves[start:stop]))
@@ -402,6 +301,19 @@ def _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads
             list(pool.map(run, starts))
 
 
+def _struct(name, values):
+    """The header's struct ``name`` filled from ``values``, which must name every field (ctypes would
+    leave a forgotten one zero: a null pointer in the kernel)."""
+    from .kernel import struct_type
+
+    cls = struct_type(name)
+    fields = [f for f, _ in cls._fields_]
+    if set(values) != set(fields):
+        raise KernelUnavailable(f"{name}: the header's fields and the values given differ: missing "
+                                f"{sorted(set(fields) - set(values))}, unknown {sorted(set(values) - set(fields))}")
+    return cls(**values)
+
+
 def _cache_tables(cache):
     if cache is None:
         return None
@@ -412,7 +324,9 @@ def _cache_tables(cache):
 
 def _cache_dims(cache):
     t = _cache_tables(cache)
-    return (1, 0, 0) if t is None else (int(t["cwords"]), int(t["csize"]), int(t["cper"]))
+    if t is None:
+        return {"cwords": 1, "csize": 0, "cper": 0}
+    return {"cwords": int(t["cwords"]), "csize": int(t["csize"]), "cper": int(t["cper"])}
 
 
 def _cache_pointers(cache, arr):

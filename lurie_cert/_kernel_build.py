@@ -48,16 +48,36 @@ def source_defines(directory: Path = HERE) -> list[tuple[str, str]]:
 
 
 def _header(directory: Path = HERE) -> str:
-    text = (Path(directory) / "_polish_core.h").read_text()
-    return re.sub(r"/\*.*?\*/", " ", text, flags=re.S)
+    """The header without its comments (``str.find``, not a regular expression: this runs at start-up)."""
+    path = Path(directory) / "_polish_core.h"
+    key = (str(path), path.stat().st_mtime_ns)
+    if key not in _HEADERS:
+        _HEADERS[key] = _strip_comments(path.read_text())
+    return _HEADERS[key]
+
+
+_HEADERS: dict = {}
+
+
+def _strip_comments(text: str) -> str:
+    out, i = [], 0
+    while True:
+        j = text.find("/*", i)
+        if j < 0:
+            out.append(text[i:])
+            return "".join(out)
+        out.append(text[i:j] + " ")
+        k = text.find("*/", j + 2)
+        i = len(text) if k < 0 else k + 2
 
 
 def abi_version(directory: Path = HERE) -> int:
     """``LC_ABI_VERSION`` as the header defines it."""
-    m = re.search(r"^\s*#\s*define\s+LC_ABI_VERSION\s+(\d+)\s*$", _header(directory), flags=re.M)
-    if m is None:
-        raise ValueError("_polish_core.h defines no LC_ABI_VERSION")
-    return int(m.group(1))
+    for line in _header(directory).splitlines():
+        words = line.replace("#", " # ", 1).split()
+        if words[:3] == ["#", "define", "LC_ABI_VERSION"] and len(words) == 4 and words[3].isdigit():
+            return int(words[3])
+    raise ValueError("_polish_core.h defines no LC_ABI_VERSION")
 
 
 def struct_fields(name: str, directory: Path = HERE) -> list[tuple[str, str]]:

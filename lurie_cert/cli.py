@@ -3,12 +3,14 @@
 A thin layer: parse, call the public API (through one module per
 subcommand in :mod:`lurie_cert.commands`), format, and map exceptions to
 exit codes: 0 ok, 1 ran but not certified or refused with a reason, 2 bad
-input.  Bad input gets exactly one line on stderr, never a traceback.  With
-``--json`` every outcome prints exactly one JSON object on stdout with at
-least ``status`` and ``reason``: the command's own (``ok``, ``certified``,
-``not_certified``, ``verified``, ``refused``, ``uncertified``, ...), or
-``bad_input`` (exit 2), ``not_certified``, ``solver_failure``, ``error`` or
-``internal_error`` (exit 1).
+input, 3 an environment failure (the installation or the machine, not the
+input: e.g. ``--backend c`` without a compiled kernel).  Bad input gets
+exactly one line on stderr, never a traceback.  With ``--json`` every
+outcome prints exactly one JSON object on stdout with at least ``status``
+and ``reason``: the command's own (``ok``, ``certified``, ``not_certified``,
+``verified``, ``refused``, ``uncertified``, ...), or ``bad_input`` (exit 2),
+``environment_error`` (exit 3), ``not_certified``, ``solver_failure``,
+``error`` or ``internal_error`` (exit 1).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ import numpy as np
 
 from ._util import jsonable
 from .commands import COMMANDS
-from .errors import InfeasibleStateError, InputError, LurieCertError, NotCertifiable, SolverFailure
+from .errors import EnvironmentFailure, InfeasibleStateError, InputError, LurieCertError, NotCertifiable, SolverFailure
 
 __all__ = ["main", "build_parser"]
 
@@ -37,7 +39,7 @@ class _Parser(argparse.ArgumentParser):
         raise InputError(f"{where}: {message}" if where else message)
 
 
-def build_parser(only=None):
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The argument parser; with ``only``, just that subcommand's (its module alone is imported:
     start-up of ``evaluate NET.npz`` loads no other command's library code)."""
     parser = _Parser(prog="lurie-cert",
@@ -48,13 +50,8 @@ def build_parser(only=None):
     for name in COMMANDS:
         if only is not None and name != only:
             continue
-        try:
-            module = importlib.import_module(f".commands.{name}", __package__)
-        except ModuleNotFoundError as exc:
-            if exc.name and exc.name.endswith(f"commands.{name}"):
-                continue  # command not built yet
-            raise
-        module.register(sub)
+        # a subcommand whose module fails to import is a broken installation: fail loudly
+        importlib.import_module(f".commands.{name}", __package__).register(sub)
     return parser
 
 
@@ -82,7 +79,7 @@ def _glue_dash_values(argv):
     return out
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> int:
     argv = _glue_dash_values(list(sys.argv[1:] if argv is None else argv))
     want_json = "--json" in argv
     try:
@@ -100,6 +97,11 @@ def main(argv=None):
             print(json.dumps({"status": "bad_input", "reason": _one_line(exc)}))
         print(f"lurie-cert: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except EnvironmentFailure as exc:
+        if want_json:
+            print(json.dumps({"status": "environment_error", "reason": _one_line(exc)}))
+        print(f"lurie-cert: environment error: {_one_line(exc)}", file=sys.stderr)
+        return 3
     except LurieCertError as exc:
         if want_json:
             status = "solver_failure" if isinstance(exc, SolverFailure) else "error"
@@ -116,6 +118,8 @@ def main(argv=None):
         print(f"lurie-cert: internal error (a bug, please report it): {type(exc).__name__}: {_one_line(exc)}",
               file=sys.stderr)
         return 1
+    for note in outcome.notes:
+        print(f"lurie-cert: note: {note}", file=sys.stderr)
     try:
         if getattr(args, "json", False):
             data = dict(outcome.data)

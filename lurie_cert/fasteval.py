@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import ctypes
 import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -297,6 +296,8 @@ def _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads
         for s in starts:
             run(s)
     else:
+        from concurrent.futures import ThreadPoolExecutor
+
         with ThreadPoolExecutor(workers) as pool:
             list(pool.map(run, starts))
 

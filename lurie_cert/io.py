@@ -20,8 +20,6 @@ here ignores it.  Any other unknown table is an error.
 from __future__ import annotations
 
 import os
-import tempfile
-import tomllib
 import zipfile
 from pathlib import Path
 
@@ -69,6 +67,8 @@ def read_table_file(path) -> dict:
         raise InputError(f"{path}: is a directory, expected a file")
     suffix = path.suffix.lower()
     if suffix == ".toml":
+        import tomllib
+
         try:
             with open(path, "rb") as fh:
                 return tomllib.load(fh)
@@ -273,14 +273,22 @@ def load_states(path, n) -> np.ndarray:
 
 
 def atomic_write(path, writer) -> None:
-    """Call ``writer(tmp_path)`` and move the result to ``path`` only on success."""
+    """Call ``writer(tmp_path)`` and move the result to ``path`` only on success.
+
+    The temporary file is created beside ``path`` with ``O_EXCL`` and mode
+    0666 less the user's umask, as ``open(path, "w")`` would create ``path``
+    (``tempfile.mkstemp`` would force 0600 on every output).
+    """
+    import secrets
+
     path = Path(path)
     if path.parent and not path.parent.exists():
         raise InputError(f"{path}: directory {path.parent} does not exist")
     if path.is_dir():
         raise InputError(f"{path}: is a directory, expected a file name")
+    tmp = str((path.parent or Path(".")) / f".{path.name}.{secrets.token_hex(6)}.tmp{path.suffix}")
     try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent or ".", suffix=path.suffix)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
     except OSError as exc:
         raise InputError(f"{path}: cannot write here ({exc.strerror})") from None
     os.close(fd)

@@ -23,14 +23,9 @@ with the reason; the outcome is decided once per process.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
-import shlex
-import shutil
 import stat
-import subprocess
 import sys
-import tempfile
 import threading
 from importlib.machinery import EXTENSION_SUFFIXES
 from pathlib import Path
@@ -206,6 +201,9 @@ def _reset() -> None:
 
 
 def _compiler() -> list[str]:
+    import shlex
+    import shutil
+
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if not cc:
         raise KernelUnavailable("no C compiler found (set CC, e.g. CC=gcc or CC='ccache gcc')")
@@ -252,6 +250,10 @@ def rebuild_kernel(*, native: bool = False, force: bool = False) -> dict:
     KernelUnavailable
         No compiler, an untrusted directory, or a failed compilation (with the compiler's message).
     """
+    import hashlib
+    import subprocess
+    import tempfile
+
     cc = _compiler()
     d = user_kernel_dir()
     _prepare_dir(d)

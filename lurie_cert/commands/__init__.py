@@ -11,7 +11,7 @@ __all__ = ["Outcome", "COMMANDS"]
 
 # Order is the order of ``lurie-cert --help``.
 COMMANDS = ("condense", "evaluate", "certify", "synthesize", "build", "export", "recover", "example", "verify",
-            "closed_loop")
+            "closed_loop", "kernel")
 
 
 @dataclass
@@ -19,12 +19,13 @@ class Outcome:
     """What a subcommand produced.
 
     ``code``: 0 ok, 1 ran but not certified / refused with a reason.
-    ``data``: must hold ``status`` and ``reason`` (:mod:`lurie_cert.cli` fills them in if a
-    handler forgets).
-    ``data``: the JSON object printed with ``--json``.
+    ``data``: the JSON object printed with ``--json``; must hold ``status`` and ``reason``
+    (:mod:`lurie_cert.cli` fills them in if a handler forgets).
     ``text``: the human-readable report.
+    ``notes``: lines for stderr, with or without ``--json`` (e.g. why the numpy backend ran).
     """
 
     code: int
     data: dict = field(default_factory=dict)
     text: str = ""
+    notes: list[str] = field(default_factory=list)

@@ -114,7 +114,7 @@ def run_network(args):
         "status": "ok", "reason": None,
         "method": "certified network" if built.certified else "network with run-time certificates",
         "claim": built.claim, "states": int(X.shape[0]), "m": int(built.m),
-        "dtype": res.dtype, "backend": res.backend, "tol": tol_used,
+        "dtype": res.dtype, "backend": res.backend, "backend_reason": res.backend_reason, "tol": tol_used,
         "layers_mean": float(res.layers.mean()), "layers_max": int(res.layers.max()),
         "layers_min": int(res.layers.min()), "depth": int(built.depth),
         "apriori_depth": int(built.depth) if built.certified else None,
@@ -145,7 +145,8 @@ def run_network(args):
     if args.report:
         write_report(args.report, _Report(res.layers, bound, res.inside), method)
         data["report"] = args.report
-    return Outcome(code, data, _text(data, X, U, args))
+    notes = [f"ran the numpy backend: {res.backend_reason}"] if res.backend_reason else []
+    return Outcome(code, data, _text(data, X, U, args), notes=notes)
 
 
 class _Report:

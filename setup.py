@@ -17,6 +17,7 @@ per platform serves every CPython from 3.11.
 """
 
 import importlib.util
+import os
 from pathlib import Path
 
 from setuptools import Extension, setup
@@ -43,11 +44,14 @@ class BuildKernel(build_ext):
             super().build_extension(ext)
 
 
+# LURIE_CERT_NO_SIMD_VARIANTS=1: one portable variant only (a third of the compile time; the
+# wheel test uses it, and a packager who wants one code path can too).
+_plain = [("LC_NO_CLONES", "1")] if os.environ.get("LURIE_CERT_NO_SIMD_VARIANTS") else []
 kernel = Extension(
     f"lurie_cert.{kb.EXT_NAME}",
     sources=[f"lurie_cert/{kb.ENTRY}"],
     depends=[f"lurie_cert/{name}" for name in kb.SOURCES],
-    define_macros=kb.source_defines(HERE / "lurie_cert"),
+    define_macros=kb.source_defines(HERE / "lurie_cert") + _plain,
     extra_compile_args=list(kb.COMPILE_ARGS),
     libraries=["m"],
     optional=True,

@@ -33,7 +33,7 @@ from pathlib import Path
 from . import _kernel_build as kb
 from .errors import KernelUnavailable
 
-__all__ = ["kernel_status", "load_kernel", "rebuild_kernel", "user_kernel_dir", "KernelUnavailable"]
+__all__ = ["kernel_status", "load_kernel", "rebuild_kernel", "user_kernel_dir", "struct_type", "KernelUnavailable"]
 
 HERE = Path(__file__).resolve().parent
 _LOCK = threading.Lock()
@@ -200,14 +200,20 @@ def _reset() -> None:
         _STATE.update(tried=False, lib=None, path=None, error=None, notes=[])
 
 
-def _compiler() -> list[str]:
+def _split_words(text: str) -> list[str]:
+    """Words of a compiler command as a shell splits them (``CC="ccache gcc"``)."""
     import shlex
+
+    return shlex.split(text, posix=os.name != "nt")
+
+
+def _compiler() -> list[str]:
     import shutil
 
     cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
     if not cc:
         raise KernelUnavailable("no C compiler found (set CC, e.g. CC=gcc or CC='ccache gcc')")
-    words = shlex.split(cc, posix=os.name != "nt")
+    words = _split_words(cc)
     if not words:
         raise KernelUnavailable(f"CC={cc!r} names no compiler")
     return words
@@ -235,7 +241,9 @@ def rebuild_kernel(*, native: bool = False, force: bool = False) -> dict:
     ----------
     native : bool
         Compile for this machine's CPU (``-march=native``) instead of the
-        portable build with SIMD variants chosen at load time.
+        portable build with SIMD variants chosen at load time.  ``$CC``
+        names the compiler (split as a shell would: ``ccache gcc``) and
+        ``$CFLAGS`` is added after the package's own flags.
     force : bool
         Retry a compilation that failed before with the same compiler and
         flags (failures are remembered in the directory, with the message).
@@ -259,7 +267,9 @@ def rebuild_kernel(*, native: bool = False, force: bool = False) -> dict:
     _prepare_dir(d)
     source_hash = kb.source_hash(HERE)
     out = _user_kernel_path(source_hash)
-    flags = [*kb.COMPILE_ARGS, *(["-march=native", "-DLC_NO_CLONES"] if native else [])]
+    # $CFLAGS last, so that it can override ours (as setuptools reads it for the install-time build)
+    flags = [*kb.COMPILE_ARGS, *(["-march=native", "-DLC_NO_CLONES"] if native else []),
+             *_split_words(os.environ.get("CFLAGS", ""))]
     key = hashlib.sha256(repr((source_hash, cc, flags, sys.platform)).encode()).hexdigest()[:16]
     failed = d / f"lurie_kernel_{key}.failed"
     if failed.is_file() and not force:

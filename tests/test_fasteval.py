@@ -43,8 +43,8 @@ def _states(seed, count, scale=BOX):
 import os  # noqa: E402
 import shutil  # noqa: E402
 
-# The kernel tests run wherever a C compiler exists; there a kernel that does not build is a failure
-# (test_kernel_builds_where_a_compiler_exists), not a skip.
+# The kernel tests run wherever a C compiler exists (the install compiled the kernel); there a kernel
+# that did not build is a failure (test_kernel_builds_where_a_compiler_exists), not a skip.
 HAVE_CC = bool(os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc"))
 needs_kernel = pytest.mark.skipif(not HAVE_CC, reason="no C compiler on this machine")
 
@@ -224,16 +224,15 @@ def test_bad_arguments_are_refused(nets):
         evaluate_batch(built, np.zeros((3, 2)), backend="gpu")
 
 
-def test_kernel_falls_back_without_compiler(tmp_path):
-    """With no usable compiler the numpy path runs (fresh interpreter, CC=false)."""
+def test_kernel_falls_back_to_numpy_and_says_why(tmp_path):
+    """With the kernel disabled the numpy path runs, and the status carries the reason (fresh interpreter)."""
     code = ("import numpy as np; from lurie_cert import fasteval as f; s = f.kernel_status(); "
-            "print(s['available'], s['reason'] is not None)")
-    env = {"CC": "false", "LURIE_CERT_CACHE": str(tmp_path), "PATH": "/usr/bin:/bin",
-           "HOME": str(tmp_path)}
+            "print(s['available'], s['reason'])")
+    env = {"LURIE_CERT_NO_KERNEL": "1", "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["False", "True"]
+    assert out.stdout.split() == ["False", "disabled", "by", "LURIE_CERT_NO_KERNEL"]
 
 
 # --------------------------------------------------------------------------

@@ -32,8 +32,10 @@ _LAZY = {
 }
 
 
-__all__ = [*_errors.__all__, "MPCProblem", "QP", "condense", "as_qp", "ExactSolution", "solve_exact", "fixed_point", "ImplicitNetwork",
-           "implicit_network", "scaling_vector", "as_gain", "unroll", "UnrolledResult", "Obstruction", *_LAZY]
+__all__ = [*_errors.__all__, "MPCProblem", "QP", "condense", "as_qp", "ExactSolution", "solve_exact", "fixed_point",
+           "ImplicitNetwork", "implicit_network", "scaling_vector", "as_gain", "unroll", "UnrolledResult",
+           "Obstruction",
+           *_LAZY]
 
 
 def __getattr__(name):

@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import math
 
+from typing import Any
+
 import numpy as np
 
 from .errors import DimensionError, InputError
@@ -34,7 +36,7 @@ def check_shape(arr, shape, name) -> None:
         raise DimensionError(f"{name} must have shape {tuple(shape)}, found {np.shape(arr)}")
 
 
-def jsonable(obj) -> object:
+def jsonable(obj) -> Any:
     """Strict-JSON data from results: lists for arrays, None for NaN, "inf"/"-inf" for infinities."""
     if isinstance(obj, dict):
         return {str(k): jsonable(v) for k, v in obj.items()}

@@ -307,7 +307,8 @@ def vertex_lower_bound(system, *, max_exhaustive=16, max_evaluations=600, seed=0
                           max_evaluations=max_evaluations, seed=seed)[0]
 
 
-def random_slope_nonlinearity(n_channels, slope, *, rng, n_pieces=4, scale=1.0, homogeneous=False) -> Callable[[np.ndarray], np.ndarray]:
+def random_slope_nonlinearity(n_channels, slope, *, rng, n_pieces=4, scale=1.0,
+                               homogeneous=False) -> Callable[[np.ndarray], np.ndarray]:
     """A random diagonal piecewise-linear nonlinearity with slopes in ``[m, L]``.
 
     Each channel is a different continuous piecewise-linear function with

@@ -26,6 +26,7 @@ the box, each active set, its rate and the radius of the ellipsoid.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -47,10 +48,10 @@ class NetworkCertificate:
     formulation: str
     scaling: str
     gain: np.ndarray
-    certificate: object | None
+    certificate: Any
     reason: str | None
     region: dict | None = None
-    obstruction: object | None = None
+    obstruction: Any = None
     extra: dict = field(default_factory=dict)
     net: object | None = field(default=None, repr=False, compare=False)
     problem: object | None = field(default=None, repr=False, compare=False)
@@ -302,7 +303,7 @@ def regional_certificate(problem, net, K, obs, *, solver="auto", states=None, sa
     margin = np.where(degenerate, 0.0, margin)
     p = net.n_units
     I = np.eye(p)
-    groups = {}
+    groups: dict = {}
     for k in range(X.shape[0]):
         key = (tuple(np.flatnonzero(active[k] & ~degenerate[k])), tuple(np.flatnonzero(degenerate[k])))
         groups.setdefault(key, []).append(k)

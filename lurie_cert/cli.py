@@ -21,8 +21,6 @@ import json
 import sys
 import traceback
 
-import numpy as np
-
 from ._util import jsonable
 from .commands import COMMANDS
 from .errors import EnvironmentFailure, InfeasibleStateError, InputError, LurieCertError, NotCertifiable, SolverFailure

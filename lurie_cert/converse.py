@@ -615,7 +615,8 @@ def recover(model, X: np.ndarray, U: np.ndarray, *, noise: float | None = None, 
                 | (np.isfinite(mdl.u_min) & (np.abs(Ut - mdl.u_min) <= sat_tol)))
     informative = bool(np.any(~at_bound))
     interior, start = _initial_costs(mdl, law)
-    initial_mismatch = validate(mdl, *start, Xh, Uh, u_scale=scale) if interior is not None else float("nan")
+    Q0, R0, P0 = start
+    initial_mismatch = validate(mdl, Q0, R0, P0, Xh, Uh, u_scale=scale) if interior is not None else float("nan")
     evaluations = 0
     if informative:
         # homotopy in the data: the states nearest the origin first (fewer

@@ -36,7 +36,6 @@ from __future__ import annotations
 import ctypes
 import os
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -110,7 +109,8 @@ def _load_kernel():
 
 
 def kernel_status() -> dict:
-    """``{"available": bool, "path": str | None, "reason": str | None, ...}`` (:func:`lurie_cert.kernel.kernel_status`)."""
+    """``{"available": bool, "path": str | None, "reason": str | None, ...}``
+    (:func:`lurie_cert.kernel.kernel_status`)."""
     from .kernel import kernel_status as status
 
     return status()
@@ -264,7 +264,8 @@ def _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads
         loxa=arr(pol.lox_abs, f64), hixa=arr(pol.hix_abs, f64), var=arr(pol.var, i32), gen=arr(gen, i32),
         has_lower=arr(pol.has_lower, i32), snap_hi=arr(pol.snap_hi, f64), snap_lo=arr(pol.snap_lo, f64),
         var_lo=arr(pol.var_lo, f64), var_hi=arr(pol.var_hi, f64),
-        first_lo=arr(pol.first_lo, f64), first_hi=arr(pol.first_hi, f64), Ld=arr(Lc, f64), LH=arr(pol.LH, f64), sqrt_Mii=arr(pol.sqrt_Mii, f64),
+        first_lo=arr(pol.first_lo, f64), first_hi=arr(pol.first_hi, f64), Ld=arr(Lc, f64), LH=arr(pol.LH, f64),
+        sqrt_Mii=arr(pol.sqrt_Mii, f64),
         **_cache_pointers(built.cache, arr)))
     ins = np.ascontiguousarray(inside.astype(np.uint8))
     fn = lib.lc_eval_scalar if scalar else (lib.lc_eval_f32 if real is np.float32 else lib.lc_eval_f64)

@@ -137,11 +137,6 @@ def is_gain_file(path) -> bool:
     from .io import npz_has_format
 
     return npz_has_format(path)
-    try:
-        with zipfile.ZipFile(path) as z:
-            return "format.npy" in z.namelist()
-    except (OSError, zipfile.BadZipFile):
-        return False
 
 
 def load_gain(path) -> GainFile:

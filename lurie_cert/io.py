@@ -22,6 +22,7 @@ from __future__ import annotations
 import os
 import zipfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -142,8 +143,9 @@ def _scalar_int(value, name):
     return int(fv)
 
 
-def problem_from_mapping(flat, *, source="input", require_cost=True) -> MPCProblem | QP:
-    """Build an MPCProblem or QP from a flat mapping of names to arrays."""
+def problem_from_mapping(flat, *, source="input", require_cost=True) -> Any:
+    """Build an MPCProblem or QP from a flat mapping of names to arrays (with ``require_cost=False``,
+    the model tuple of :func:`load_model`)."""
     keys = set(flat)
     if keys & {"H", "G"} and keys & {"A", "B"}:
         raise InputError(f"{source}: give either an MPC ([system], [cost], ...) or a raw [qp], not both")
@@ -192,7 +194,7 @@ def load_problem(path) -> MPCProblem | QP:
     return problem_from_mapping(_flatten(data, path), source=str(path))
 
 
-def load_model(path) -> MPCProblem | QP:
+def load_model(path) -> tuple:
     """Load a cost-free MPC model: returns (A, B, N, bounds dict)."""
     data = read_table_file(path)
     flat = _flatten(data, path)

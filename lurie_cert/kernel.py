@@ -58,7 +58,8 @@ def struct_type(name: str) -> type:
 
 
 def user_kernel_dir() -> Path:
-    """Where :func:`rebuild_kernel` writes: ``$LURIE_CERT_CACHE``, ``$XDG_CACHE_HOME/lurie-cert`` or ``~/.cache/lurie-cert``."""
+    """Where :func:`rebuild_kernel` writes: ``$LURIE_CERT_CACHE``, ``$XDG_CACHE_HOME/lurie-cert`` or
+    ``~/.cache/lurie-cert``."""
     env = os.environ.get("LURIE_CERT_CACHE")
     if env:
         return Path(env)

@@ -259,7 +259,7 @@ class LurieSystem:
         """
         m, L = _method_slope(m, L)
         alpha = 2.0 / (L + m) if alpha is None else _positive(alpha, "alpha")
-        return cls([[1.0]], [[-alpha]], [[1.0]], None, (m, L), f"gradient (alpha={alpha:.4g})")
+        return cls([[1.0]], [[-alpha]], [[1.0]], None, (m, L), f"gradient (alpha={alpha:.4g})")  # type: ignore[arg-type]  # array_like
 
     @classmethod
     def nesterov(cls, m, L, *, alpha=None, beta=None) -> LurieSystem:
@@ -288,7 +288,7 @@ class LurieSystem:
             beta = (math.sqrt(L) - math.sqrt(m)) / (math.sqrt(L) + math.sqrt(m))
         beta = float(beta)
         A = [[1.0 + beta, -beta], [1.0, 0.0]]
-        return cls(A, [[-alpha], [0.0]], [[1.0 + beta, -beta]], None, (m, L),
+        return cls(A, [[-alpha], [0.0]], [[1.0 + beta, -beta]], None, (m, L),  # type: ignore[arg-type]  # array_like
                    f"nesterov (alpha={alpha:.4g}, beta={beta:.4g})")
 
     @classmethod
@@ -317,7 +317,7 @@ class LurieSystem:
         alpha = 4.0 / (sL + sm) ** 2 if alpha is None else _positive(alpha, "alpha")
         beta = ((sL - sm) / (sL + sm)) ** 2 if beta is None else float(beta)
         A = [[1.0 + beta, -beta], [1.0, 0.0]]
-        return cls(A, [[-alpha], [0.0]], [[1.0, 0.0]], None, (m, L),
+        return cls(A, [[-alpha], [0.0]], [[1.0, 0.0]], None, (m, L),  # type: ignore[arg-type]  # array_like
                    f"heavy-ball (alpha={alpha:.4g}, beta={beta:.4g})")
 
     @classmethod

@@ -404,7 +404,7 @@ def soften(problem, weight) -> tuple[QP, int]:
     rows = np.flatnonzero(soft)
     # pair the two sides of each bound (g and -c g): one slack per bound
     dirs = G[rows] / np.linalg.norm(G[rows], axis=1, keepdims=True) if rows.size else G[rows]
-    slack_of = {}
+    slack_of: dict[int, tuple[int, float]] = {}
     k = 0
     for i, r in enumerate(rows):
         if int(r) in slack_of:
@@ -413,7 +413,7 @@ def soften(problem, weight) -> tuple[QP, int]:
         for j in range(i + 1, rows.size):
             if int(rows[j]) not in slack_of and np.abs(dirs[i] + dirs[j]).max() <= 1e-10:
                 c = np.linalg.norm(G[rows[j]]) / np.linalg.norm(G[r])
-                slack_of[int(rows[j])] = (k, -c)
+                slack_of[int(rows[j])] = (k, -float(c))
                 break
         k += 1
     Gs = np.zeros((G.shape[0], k))

@@ -71,12 +71,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from ._util import check_choice
 from .errors import InputError
+
+if TYPE_CHECKING:  # annotations only: scipy.sparse is imported where it is used
+    import scipy.sparse as sp
 
 __all__ = [
     "Multiplier",

@@ -218,16 +218,16 @@ def implicit_network(problem, *, formulation="merged", scaling="jacobi", centrin
         hix = np.array([qp.S_u[a] for a, _, _ in units], dtype=float).reshape(p, n)
         lo0 = np.full(p, -np.inf)
         lox = np.zeros((p, n))
-        labels = []
+        names = []
         for i, (a, b, c) in enumerate(units):
             if b >= 0:
                 # -c g u <= S_b x + w_b  <=>  g u >= -(S_b x + w_b)/c
                 lo0[i] = -qp.w[b] / c
                 lox[i] = -qp.S_u[b] / c
-                labels.append(f"{qp.labels[a]} and {qp.labels[b]}")
+                names.append(f"{qp.labels[a]} and {qp.labels[b]}")
             else:
-                labels.append(qp.labels[a])
-        labels = tuple(labels)
+                names.append(qp.labels[a])
+        labels = tuple(names)
     M = g @ Hinv @ g.T
     p = g.shape[0]
     net = ImplicitNetwork(

@@ -624,7 +624,7 @@ def pwa_from_samples(X, U, *, u_min=None, u_max=None, rtol=1e-7, noise=0.0, neig
     sat[np.isfinite(u_max) & (np.abs(U - u_max) <= sat_tol)] = 1
     sat[np.isfinite(u_min) & (np.abs(U - u_min) <= sat_tol)] = -1
     labels = np.full(s, -1, dtype=int)
-    pieces = []
+    pieces: list = []
     k_nb = neighbours or (2 * n + 2)
     # an offset is "zero" (the interior piece) to the rounding of an exact fit,
     # or to 5 standard errors of an intercept fitted to noisy samples
@@ -1110,7 +1110,7 @@ def plot_partition(law, path, *, title=None, grid_law=None, box=None, resolution
     lo, hi = np.asarray(box[0], float), np.asarray(box[1], float)
     fig, ax = plt.subplots(figsize=(7.4, 5.6))
     npieces = max(len(law.pieces), 1)
-    palette = list(plt.get_cmap("tab10").colors) + list(plt.get_cmap("Set3").colors)
+    palette = list(plt.get_cmap("tab10").colors) + list(plt.get_cmap("Set3").colors)  # type: ignore[attr-defined]
     colors = [palette[i % len(palette)] for i in range(max(npieces, 1))]
     cmap = ListedColormap(colors)
     if grid_law is not None:

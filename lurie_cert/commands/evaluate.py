@@ -18,7 +18,8 @@ def register(sub):
                     "law is the default (--exact); --depth J evaluates the unrolled network instead. "
                     "For a built network file (.npz from 'build') the certified network runs.")
     p.add_argument("target", metavar="PROBLEM|NET.npz")
-    p.add_argument("--states", required=True, metavar="FILE", help="states, one per row (.csv without header, or 2-D .npy) (required)")
+    p.add_argument("--states", required=True, metavar="FILE",
+                   help="states, one per row (.csv without header, or 2-D .npy) (required)")
     p.add_argument("--exact", action="store_true", help="exact MPC law (QP solved, active set verified)")
     p.add_argument("--depth", type=int, help="evaluate the unrolled network with this many layers")
     p.add_argument("--gain", help="unrolling gain K: a number (K = number*I) or a .npy/.csv matrix (default 0)")
@@ -27,7 +28,8 @@ def register(sub):
     p.add_argument("--scaling", choices=("none", "jacobi", "auto"), default="jacobi",
                    help="(with --depth) the row scaling of the units (default: jacobi)")
     p.add_argument("--tol", type=float, help="(built network) early-exit tolerance on the control error")
-    p.add_argument("--report", metavar="FILE", help="(built network) per-state layers used and error bound (.json or .csv)")
+    p.add_argument("--report", metavar="FILE",
+                   help="(built network) per-state layers used and error bound (.json or .csv)")
     p.add_argument("--float32", action="store_true", help="(built network) evaluate in float32")
     p.add_argument("--fallback", choices=("none", "exact"), default="none",
                    help="(built network) solve states without a certified bound within tol exactly "
@@ -85,7 +87,8 @@ def run(args):
         data["u"] = U.tolist()
         lines = [f"{method}: first control move at {U.shape[0]} states"]
         for x, u in zip(X[:20], U[:20]):
-            lines.append("  x = [" + ", ".join(f"{v:.6g}" for v in x) + "]  ->  u = [" + ", ".join(f"{v:.10g}" for v in u) + "]")
+            lines.append("  x = [" + ", ".join(f"{v:.6g}" for v in x) + "]  ->  u = ["
+                         + ", ".join(f"{v:.10g}" for v in u) + "]")
         if U.shape[0] > 20:
             lines.append(f"  ... ({U.shape[0] - 20} more; use --output or --json)")
         text = "\n".join(lines)

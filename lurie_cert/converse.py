@@ -44,7 +44,8 @@ recovers costs that *reproduce the law*:
    with the noise.
 6. **Identifiability**: the posterior covariance of the cost directions,
    scale and gauge projected out; directions of ``(Q, R)`` the data do not
-   determine make the status "not identifiable", terminal-cost directions
+   determine make the status "reproduced (equivalence class)" (the costs returned are one member
+   of the class that reproduces the data, exit 0), terminal-cost directions
    set by the prior are reported.
 
 The returned costs are normalised to ``trace(R) = m``.
@@ -265,7 +266,9 @@ def validate(model, Q: np.ndarray, R: np.ndarray, P: np.ndarray, X: np.ndarray, 
 # --------------------------------------------------------------------------
 
 #: statuses of a recovery, and the exit code of ``lurie-cert recover`` for each
-STATUSES = {"reproduced": 0, "not identifiable": 1, "not reproduced": 1, "solver_failure": 1}
+# Exit codes: the data reproduced is a right answer, unique or not (then the costs returned are one member
+# of the class that reproduces them, of dimension equivalence_class_dimension); only a law not reproduced fails.
+STATUSES = {"reproduced": 0, "reproduced (equivalence class)": 0, "not reproduced": 1, "solver_failure": 1}
 
 
 @dataclass(frozen=True)
@@ -291,9 +294,11 @@ class Recovery:
         the prior (not the data) decided; None when there is nothing to add
     fitting_residuals : largest fitting residual of each piece (relative)
     status : "reproduced" (the re-solved MPC reproduces the data within the
-        noise, and the data determine Q and R), "not identifiable" (it
-        reproduces them, but so do other stage costs), "not reproduced" (no
-        cost found reproduces the data within the noise) or "solver_failure"
+        noise, and the data determine Q and R), "reproduced (equivalence class)" (it
+        reproduces them, and so do other stage costs: the costs returned are
+        one member of a class of dimension :attr:`equivalence_class_dimension`),
+        "not reproduced" (no cost found reproduces the data within the noise)
+        or "solver_failure"
     interior : :class:`InverseLQR` of the interior piece (or None)
     initial_mismatch : held-out mismatch of the inverse-LQR member (P the
         stationary cost-to-go, i.e. DARE(Q, R)) before the refinement
@@ -361,11 +366,17 @@ class Recovery:
     @property
     def reproduced(self):
         """Whether the re-solved MPC reproduces the data within the noise (Q, R may still be a family)."""
-        return self.status in ("reproduced", "not identifiable")
+        return self.status in ("reproduced", "reproduced (equivalence class)")
 
     @property
     def identified(self):
         return self.status == "reproduced"
+
+    @property
+    def equivalence_class_dimension(self) -> int:
+        """Dimension of the set of stage costs (Q, R) that reproduce the data as the returned ones do:
+        scale, the gauge, and the directions the data do not determine."""
+        return 1 + int(self.gauge_dimension) + int(self.unidentified_dimension)
 
     def contains(self, Q, R, P, *, rtol=1e-8):
         """Whether (Q, R, P) gives the same law as the recovered costs (same QP up to scale)."""
@@ -382,6 +393,8 @@ class Recovery:
             "tolerance": float(self.tolerance),
             "family_dimension": self.family_dimension,
             "unidentified_dimension": int(self.unidentified_dimension),
+            "equivalence_class_dimension": self.equivalence_class_dimension,
+            "unique": self.identified,
             "gauge_dimension": int(self.gauge_dimension),
             "prior_directions": int(self.prior_directions),
             "cost_uncertainty": float(self.cost_uncertainty),
@@ -428,6 +441,9 @@ class Recovery:
         if self.duplicates or self.clipped:
             lines.append(f"  data: {self.duplicates} duplicate rows dropped, {self.clipped} inputs beyond a "
                          "bound by at most the noise clipped")
+        if self.status == "reproduced (equivalence class)":
+            lines.append(f"  the costs above are one member of the {self.equivalence_class_dimension}-dimensional class "
+                         "of (Q, R) that reproduces the data (scale, gauge and the directions the data do not see)")
         if self.reason:
             lines.append(f"  reason: {self.reason}")
         return "\n".join(lines)
@@ -683,7 +699,7 @@ def recover(model, X: np.ndarray, U: np.ndarray, *, noise: float | None = None, 
     if not informative:
         reason = ("every sample is saturated: the law is constant on each piece and carries no "
                   "information about Q, R or P (nothing is identifiable)")
-        status = "not identifiable"
+        status = "reproduced (equivalence class)"
         unident = len(dirs) - 1 - g
     elif not reproduced:
         reason = (f"no cost found reproduces the data within the noise: held-out error max {mismatch:.2e}, "
@@ -702,7 +718,7 @@ def recover(model, X: np.ndarray, U: np.ndarray, *, noise: float | None = None, 
                   f"±{cost_uncertainty:.1e} (relative, one standard deviation; {noise_text}), even with the "
                   f"terminal cost held near DARE(Q, R). The costs returned reproduce the data (held-out max "
                   f"{mismatch:.1e}), and so do other stage costs")
-        status = "not identifiable"
+        status = "reproduced (equivalence class)"
     elif unc["prior_directions"]:
         k = unc["prior_directions"]
         reason = (f"the data, reproduced within the noise ({noise_text}; held-out max {mismatch:.1e}, "

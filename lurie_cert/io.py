@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from ._util import check_choice
 from .errors import DimensionError, InputError
 from .mpc import QP, MPCProblem
 
@@ -194,12 +195,22 @@ def load_problem(path) -> MPCProblem | QP:
     return problem_from_mapping(_flatten(data, path), source=str(path))
 
 
-def load_model(path) -> tuple:
-    """Load a cost-free MPC model: returns (A, B, N, bounds dict)."""
+def load_model(path, *, costs: str = "ignore") -> tuple:
+    """Load a cost-free MPC model: returns (A, B, N, bounds dict).
+
+    ``costs``: what to do with a ``[cost]`` table (Q, R, P): ``"ignore"`` it
+    (a problem file read as its model) or ``"refuse"`` the file (``recover``,
+    whose answer the costs are).
+    """
+    check_choice(costs, ("ignore", "refuse"), "costs")
     data = read_table_file(path)
     flat = _flatten(data, path)
-    for k in ("Q", "R", "P"):
-        flat.pop(k, None)
+    given = [k for k in ("Q", "R", "P") if k in flat]
+    if given and costs == "refuse":
+        raise InputError(f"{path}: the model gives costs ({', '.join(given)}), which are what 'recover' finds: "
+                         "remove the [cost] table (the model is [system], [horizon] and [constraints])")
+    for k in given:
+        flat.pop(k)
     return problem_from_mapping(flat, source=str(path), require_cost=False)
 
 

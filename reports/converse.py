@@ -383,7 +383,7 @@ def main_report():
       f"up to scale and gauge (the inverse-LQR family, dimension {ri.family_dimension}): Q is recovered to "
       f"{np.abs(ri.Q - Qc).max() / np.abs(Qc).max():.1e} of the true canonical Q~, the status is "
       f"\"{ri.status}\" and the reason names the prior. Where the stage costs themselves are not seen "
-      "(the one-step network above, saturated samples only) the status is \"not identifiable\".\n")
+      "(the one-step network above, saturated samples only) the status is \"reproduced (equivalence class)\".\n")
 
     # ---------------------------------------------------------------- issue 10: noisy samples
     w("## Noisy samples\n")
@@ -595,10 +595,11 @@ def main_report():
       "not DARE) the data win: their weight is 1/σ².")
     w("- *Identification*: the posterior covariance of the cost directions (data, and the prior on P), "
       "scale and gauge projected out. Q, R are *identified* when every direction of (Q, R) has a "
-      "standard deviation below 10 % (relative); otherwise \"not identifiable\" (exit 1). Terminal-cost "
+      "standard deviation below 10 % (relative); otherwise \"reproduced (equivalence class)\" (exit 0: the costs returned are one "
+      "member of the class that reproduces the data, of dimension `equivalence_class_dimension`). Terminal-cost "
       "directions where the prior carries more information than the data are counted "
       "(`prior_directions`) and named in the reason (exit 0).")
-    w("- *Statuses and exit codes*: \"reproduced\" 0; \"not identifiable\", \"not reproduced\", "
+    w("- *Statuses and exit codes*: \"reproduced\" and \"reproduced (equivalence class)\" 0; \"not reproduced\", "
       "\"solver_failure\" 1; bad input 2 (`\"status\": \"bad_input\"` in the JSON, one line on stderr).")
     w("- *Saturation*: a constant extreme value shared by at least 5 % of the samples (and 5 samples). A "
       "model without that bound or a saturation at a value other than the model's bound is refused as "

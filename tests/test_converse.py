@@ -188,7 +188,7 @@ def test_only_saturated_samples_identify_nothing(seed_problem):
     U = np.asarray(solve_exact(seed_problem, X).u)[:, :1]
     keep = np.abs(np.abs(U[:, 0]) - 10) < 1e-9
     rec = recover(_model(seed_problem), X[keep][:200], U[keep][:200])
-    assert rec.status == "not identifiable" and "every sample is saturated" in rec.reason
+    assert rec.status == "reproduced (equivalence class)" and "every sample is saturated" in rec.reason
 
 
 def test_saturation_without_a_bound_is_refused(seed_problem):
@@ -237,7 +237,7 @@ def test_recover_from_relu_clip_network():
         recover_from_network(_model(pr), net, samples=200, held_out=100)
     rec = recover_from_network(_model(pr), net, box=([-60, -60], [60, 60]), samples=200, held_out=100)
     assert rec.mismatch <= 1e-6
-    assert rec.status == "not identifiable" and rec.unidentified_dimension >= 1
+    assert rec.status == "reproduced (equivalence class)" and rec.unidentified_dimension >= 1
     assert np.all(np.abs(rec.law.X) <= 60)  # the box is never grown
 
 
@@ -585,3 +585,24 @@ def test_inverse_lqr_refuses_an_inaccurate_solve(monkeypatch):
     monkeypatch.setattr(_sdp, "_solve_once", inaccurate)
     with pytest.raises(SolverFailure, match="optimal_inaccurate"):
         inverse_lqr([[a]], [[b]], [[e]])
+
+
+def test_cli_recover_not_unique_exits_0_with_the_class(files, seed_problem, capsys, tmp_path):
+    """Exact MPC data whose costs reproduce the law but are not unique (every sample saturated):
+    exit 0, the status names the equivalence class and its dimension is reported."""
+    X = np.random.default_rng(4).uniform(-60, 60, (2000, 2))
+    U = np.asarray(solve_exact(seed_problem, X).u)[:, :1]
+    keep = np.abs(np.abs(U[:, 0]) - 10) < 1e-9
+    np.savetxt(tmp_path / "sat.csv", np.c_[X[keep][:200], U[keep][:200]], delimiter=",", fmt="%.17g")
+    code = main(["recover", "--model", str(files / "model.toml"), "--samples", str(tmp_path / "sat.csv"), "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and out["status"] == "reproduced (equivalence class)"
+    assert out["unique"] is False and out["equivalence_class_dimension"] >= 2
+    assert out["mismatch"] <= 1e-9
+
+
+def test_cli_recover_refuses_a_model_with_costs(files, capsys, tmp_path):
+    (tmp_path / "with_cost.toml").write_text(MODEL_TOML + "[cost]\nQ = [[1.0, 0.0], [0.0, 1.0]]\nR = [[1.0]]\n")
+    code = main(["recover", "--model", str(tmp_path / "with_cost.toml"), "--samples", str(files / "samples.csv")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "gives costs (Q, R)" in err[0] and "[cost]" in err[0]

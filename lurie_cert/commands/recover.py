@@ -21,8 +21,10 @@ def register(sub):
                     "least squares on the re-solved MPC (the first moves weighed by the noise, the terminal "
                     "cost held near DARE(Q, R) where the data do not see it), and report the error on held-out "
                     "states beside the noise (all relative to u_max - u_min). Exit 0: status 'reproduced' (the "
-                    "re-solved MPC reproduces the data within the noise, and the data determine Q and R); 1: "
-                    "'not identifiable', 'not reproduced' or 'solver_failure' (see 'reason'); 2: bad input.")
+                    "re-solved MPC reproduces the data within the noise, and the data determine Q and R) or "
+                    "'reproduced (equivalence class)' (reproduced, and so do other costs: the costs returned are "
+                    "one member of a class of dimension 'equivalence_class_dimension'); 1: 'not reproduced' or "
+                    "'solver_failure' (see 'reason'); 2: bad input.")
     p.add_argument("--model", required=True, metavar="MODEL.toml",
                    help="cost-free model: [system] A, B; [horizon] N; [constraints] (no [cost]) (required)")
     src = p.add_mutually_exclusive_group(required=True)
@@ -104,7 +106,7 @@ def run(args):
     if not 0.0 < args.holdout < 1.0:
         raise InputError(f"--holdout {args.holdout}: must be between 0 and 1")
     noise = _noise_arg(args.noise)
-    A, B, N, bounds = load_model(args.model)
+    A, B, N, bounds = load_model(args.model, costs="refuse")
     mdl = model_iv((A, B, N, bounds))
     if args.samples:
         X, U = load_samples(args.samples, mdl.n, mdl.m)

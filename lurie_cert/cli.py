@@ -60,15 +60,29 @@ def _version():
 
 
 # Options whose values may start with "-" (argparse would read "-200:200,..."
-# as an option): glue them to their value.
+# as an option): glue them to their value.  A negative number after any option
+# is glued too: argparse takes "-5" and "-.5" for numbers but "-1e-6" for an
+# option ("expected one argument"), so "--tol -1e-6" would never reach the
+# option's own check.
 _DASH_VALUES = ("--state-box", "--gain")
+
+
+def _negative_number(text):
+    if not text.startswith("-") or text.startswith("--"):
+        return False
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
 
 
 def _glue_dash_values(argv):
     out, i = [], 0
     while i < len(argv):
         a = argv[i]
-        if a in _DASH_VALUES and i + 1 < len(argv):
+        if i + 1 < len(argv) and a.startswith("--") and "=" not in a and (
+                a in _DASH_VALUES or _negative_number(argv[i + 1])):
             out.append(f"{a}={argv[i + 1]}")
             i += 2
             continue

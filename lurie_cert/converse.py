@@ -442,8 +442,9 @@ class Recovery:
             lines.append(f"  data: {self.duplicates} duplicate rows dropped, {self.clipped} inputs beyond a "
                          "bound by at most the noise clipped")
         if self.status == "reproduced (equivalence class)":
-            lines.append(f"  the costs above are one member of the {self.equivalence_class_dimension}-dimensional class "
-                         "of (Q, R) that reproduces the data (scale, gauge and the directions the data do not see)")
+            lines.append(f"  the costs above are one member of the {self.equivalence_class_dimension}-dimensional "
+                         "class of (Q, R) that reproduces the data (scale, gauge and the directions the data do "
+                         "not see)")
         if self.reason:
             lines.append(f"  reason: {self.reason}")
         return "\n".join(lines)

@@ -38,6 +38,7 @@ __all__ = [
     "load_states",
     "load_matrix",
     "npz_has_format",
+    "lurie_cert_file_kind",
     "save_array",
     "atomic_write",
 ]
@@ -126,11 +127,37 @@ def _flatten(data, path):
     return flat
 
 
+def _plain(v):
+    """A numpy scalar as the Python value it holds (messages print 10.5, not np.float64(10.5))."""
+    return v.item() if isinstance(v, np.generic) else v
+
+
+def _check_numeric(value, name, source):
+    """Refuse text and booleans where numbers belong: ``R = "10"`` is not 10 (``"inf"`` and
+    ``"-inf"`` inside arrays are numbers, converted by :func:`_fix_inf` before)."""
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "fiu":
+            what = "booleans" if value.dtype.kind == "b" else f"dtype {value.dtype}"
+            raise InputError(f"{source}: {name} must be numeric, found {what}")
+        return
+    stack = [value]
+    while stack:
+        v = stack.pop()
+        if isinstance(v, (list, tuple)):
+            stack.extend(v)
+        elif isinstance(v, (bool, np.bool_)):
+            raise InputError(f"{source}: {name} must be numeric, found the boolean {_plain(v)}")
+        elif isinstance(v, (str, np.str_, bytes)):
+            raise InputError(f"{source}: {name} must be numeric, found the text {str(v)!r}")
+        elif not isinstance(v, (int, float, np.integer, np.floating)):
+            raise InputError(f"{source}: {name} must be numeric, found {type(v).__name__} {v!r}")
+
+
 def _scalar_int(value, name):
     arr = np.asarray(value)
     if arr.size != 1:
         raise InputError(f"{name} must be a single integer, found shape {arr.shape}")
-    v = arr.reshape(-1)[0]
+    v = _plain(arr.reshape(-1)[0])
     if isinstance(v, (bool, np.bool_)):
         raise InputError(f"{name} must be an integer, found a boolean ({bool(v)})")
     if isinstance(v, (str, np.str_)):
@@ -148,6 +175,8 @@ def problem_from_mapping(flat, *, source="input", require_cost=True) -> Any:
     """Build an MPCProblem or QP from a flat mapping of names to arrays (with ``require_cost=False``,
     the model tuple of :func:`load_model`)."""
     keys = set(flat)
+    for k in sorted(keys & (_MPC_KEYS | _QP_KEYS) - {"N", "m"}):
+        _check_numeric(flat[k], k, source)
     if keys & {"H", "G"} and keys & {"A", "B"}:
         raise InputError(f"{source}: give either an MPC ([system], [cost], ...) or a raw [qp], not both")
     if "H" in keys or "G" in keys:
@@ -187,8 +216,32 @@ def _as_vector(value, name):
     return arr
 
 
+def lurie_cert_file_kind(path) -> str | None:
+    """``"network file"``, ``"gain file"`` (or another lurie-cert format) for an ``.npz`` that
+    carries a ``format`` entry, else None (a problem file, or not ours)."""
+    if not npz_has_format(path):
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            fmt = str(data["format"])
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile, EOFError):
+        return "lurie-cert file"
+    return {"lurie-cert-network": "network file", "lurie-cert-gain": "gain file"}.get(fmt, f"{fmt} file")
+
+
+_NOT_A_PROBLEM = {
+    "network file": "(from 'lurie-cert build'), not a problem file: give the problem it was built from "
+                    "(a network file is read by evaluate, export and verify)",
+    "gain file": "(from 'lurie-cert synthesize --out'), not a problem file: give it with --gain, and the "
+                 "problem as the first argument",
+}
+
+
 def load_problem(path) -> MPCProblem | QP:
     """Load an MPC problem or a raw QP from a TOML, .npz or .mat file."""
+    kind = lurie_cert_file_kind(path)
+    if kind is not None:
+        raise InputError(f"{path}: this is a {kind} {_NOT_A_PROBLEM.get(kind, ', not a problem file')}")
     data = read_table_file(path)
     if "lurie" in data:
         raise InputError(f"{path}: this is a Lurie-system file ([lurie]); this command needs an MPC problem")
@@ -203,6 +256,9 @@ def load_model(path, *, costs: str = "ignore") -> tuple:
     whose answer the costs are).
     """
     check_choice(costs, ("ignore", "refuse"), "costs")
+    kind = lurie_cert_file_kind(path)
+    if kind is not None:
+        raise InputError(f"{path}: this is a {kind}, not a model file ([system], [horizon], [constraints])")
     data = read_table_file(path)
     flat = _flatten(data, path)
     given = [k for k in ("Q", "R", "P") if k in flat]

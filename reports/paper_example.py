@@ -2,7 +2,8 @@
 
     python reports/paper_example.py [--quick]
 
-The same function runs behind ``lurie-cert example paper --out reports``.
+The same function (:func:`lurie_cert.paper_example.run_report`) runs behind
+``lurie-cert example paper --out DIR``.
 """
 
 import json
@@ -13,8 +14,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_report import run_report  # noqa: E402
+from lurie_cert.paper_example import run_report  # noqa: E402 (after the backend is chosen)
 
 
 def main(argv=None):

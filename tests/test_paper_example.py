@@ -11,9 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lurie_cert.commands.example import load_report_module
-
-paper = load_report_module()
+from lurie_cert import paper_example as paper
 from lurie_cert.exact import fixed_point, solve_exact
 from lurie_cert.mpc import condense
 from lurie_cert.network import implicit_network, unroll

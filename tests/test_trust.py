@@ -582,9 +582,7 @@ def test_json_outcomes_build_export_recover_verify(genuine, tmp_path, monkeypatc
 
 
 def test_json_outcomes_example(monkeypatch, tmp_path):
-    from lurie_cert.commands.example import load_report_module
-
-    paper = load_report_module()
+    from lurie_cert import paper_example as paper
 
     monkeypatch.setattr(paper, "run_report", lambda out, **kw: {"certified": True, "text": "report"})
     _outcome(["example", "paper", "--out", tmp_path / "r"], 0, "ok")

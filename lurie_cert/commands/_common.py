@@ -7,7 +7,24 @@ import numpy as np
 from ..errors import InputError
 from ..io import load_matrix
 
-__all__ = ["add_json", "add_soft", "soft_problem", "gain_option", "gain_value", "parse_gain", "parse_box", "fmt_matrix"]
+__all__ = ["require_network_file", "add_json", "add_soft", "soft_problem", "gain_option", "gain_value", "parse_gain",
+           "parse_box", "fmt_matrix"]
+
+
+def require_network_file(path) -> None:
+    """Refuse, naming the kind of file, anything but a network file where one is needed."""
+    from pathlib import Path
+
+    from ..io import lurie_cert_file_kind
+
+    kind = lurie_cert_file_kind(path)
+    if kind == "network file" or not Path(path).is_file():
+        return  # the loader says what is wrong with a missing or broken network file
+    if kind is not None:
+        raise InputError(f"{path}: this is a {kind}, not a network file (make one with 'lurie-cert build')")
+    if Path(path).suffix.lower() in (".toml", ".mat", ".npz"):
+        raise InputError(f"{path}: this is a problem file, not a network file: make one with "
+                         f"'lurie-cert build {path} --tol TOL --state-box lo:hi,... --out NET.npz'")
 
 
 def add_json(parser):

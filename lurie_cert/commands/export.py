@@ -2,7 +2,7 @@
 
 from ..errors import InputError
 from . import Outcome
-from ._common import add_json
+from ._common import add_json, require_network_file
 
 __all__ = ["register", "run"]
 
@@ -31,6 +31,7 @@ def run(args):
         from ..export import _need_onnx
 
         _need_onnx()  # before loading anything: a missing extra is a one-line error
+    require_network_file(args.target)
     built = load_network(args.target)
     if args.format == "c":
         h, c = export_c(built, args.out)

@@ -1,7 +1,7 @@
 """``lurie-cert verify FILE``: re-check a network file or a certificate document in numpy alone."""
 
 from . import Outcome
-from ._common import add_json
+from ._common import add_json, require_network_file
 
 __all__ = ["register", "run"]
 
@@ -30,6 +30,8 @@ def run(args):
     from ..io import load_problem
     from ..verify import verify_file
 
+    if not str(args.file).lower().endswith(".json"):
+        require_network_file(args.file)
     problem = load_problem(args.problem) if args.problem else None
     res = verify_file(args.file, public_key=args.public_key, problem=problem)
     return Outcome(0 if res.verified else 1, res.to_json(), res.summary())

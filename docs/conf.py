@@ -44,7 +44,7 @@ exclude_patterns = ["_build", "Thumbs.db", ".DS_Store"]
 # annotations.
 nitpicky = True
 nitpick_ignore_regex = [
-    (r"py:.*", r"(numpy|np|scipy|sp|sla|cvxpy|cp|pathlib|onnx|control|collections\.abc|typing)(\..*)?"),
+    (r"py:.*", r"(numpy|np|scipy|sp|sla|cvxpy|cp|pathlib|onnx|control|collections\.abc|typing|ctypes|argparse)(\..*)?"),
     (r"py:.*", r"(optional|array_like|array-like|callable|path-like|file-like)"),
 ]
 

@@ -15,7 +15,7 @@ temporary directory.
 Before a kernel is called, its report is compared with the header: the ABI
 number (``LC_ABI_VERSION``), the hash of the sources it was compiled from,
 and the sizes of ``lc_dims`` and ``lc_weights``, whose ctypes mirrors are
-generated from the header's declarations (:mod:`lurie_cert._kernel_build`).
+generated from the header's declarations (``lurie_cert._kernel_build``).
 A kernel that cannot be loaded raises :class:`~lurie_cert.errors.KernelUnavailable`
 with the reason; the outcome is decided once per process.
 """

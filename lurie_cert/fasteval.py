@@ -98,16 +98,6 @@ class BatchResult:
 # the compiled kernel (lurie_cert.kernel: found, checked and loaded there)
 # --------------------------------------------------------------------------
 
-def _load_kernel():
-    """The kernel library, or None when it cannot be loaded (the reason is in :func:`kernel_status`)."""
-    from .kernel import load_kernel
-
-    try:
-        return load_kernel()
-    except KernelUnavailable:
-        return None
-
-
 def kernel_status() -> dict:
     """``{"available": bool, "path": str | None, "reason": str | None, ...}``
     (:func:`lurie_cert.kernel.kernel_status`)."""

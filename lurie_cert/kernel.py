@@ -221,18 +221,20 @@ def _compiler() -> list[str]:
 
 
 def _prepare_dir(d: Path) -> None:
-    """Create ``d`` mode 0700, or check that the existing one is the user's (and make it 0700)."""
+    """Create ``d`` mode 0700, or check that the existing one is the user's and only the user can write it.
+
+    An existing directory is never re-moded (``LURIE_CERT_CACHE`` may name
+    one the user shares read access to); a shared one such as ``/tmp`` is refused.
+    """
+    if d.is_symlink():
+        raise KernelUnavailable(f"{d} is a symbolic link: refusing to compile into it")
     try:
         d.mkdir(mode=0o700, parents=True, exist_ok=True)
     except OSError as exc:
         raise KernelUnavailable(f"cannot create {d}: {exc.strerror or exc}") from None
-    if d.is_symlink():
-        raise KernelUnavailable(f"{d} is a symbolic link: refusing to compile into it")
     why = _untrusted(d)
-    if why and "writable by other users" not in why:
+    if why:
         raise KernelUnavailable(f"refusing to compile into {why}")
-    if hasattr(os, "getuid"):
-        os.chmod(d, 0o700)  # ours (checked above): nobody else may write or read it
 
 
 def rebuild_kernel(*, native: bool = False, force: bool = False) -> dict:

@@ -200,6 +200,18 @@ def test_nothing_is_loaded_from_an_untrusted_directory(tmp_path, monkeypatch):
     assert any("writable by other users" in n for n in status["notes"])
 
 
+def test_rebuild_refuses_a_shared_directory(tmp_path, monkeypatch):
+    """A directory others can write (as /tmp) is refused, and left as it was."""
+    d = tmp_path / "shared"
+    d.mkdir()
+    os.chmod(d, 0o1777)
+    monkeypatch.setenv("LURIE_CERT_CACHE", str(d))
+    monkeypatch.setenv("CC", "false")
+    with pytest.raises(KernelUnavailable, match="writable by other users"):
+        kernel.rebuild_kernel()
+    assert d.stat().st_mode & 0o7777 == 0o1777 and list(d.iterdir()) == []
+
+
 def test_rebuild_refuses_a_directory_of_another_user(tmp_path, monkeypatch):
     d = tmp_path / "cache"
     d.mkdir()

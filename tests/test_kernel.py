@@ -297,8 +297,9 @@ def test_wheel_is_a_platform_wheel_whose_kernel_runs_without_a_compiler(tmp_path
     source tree with no compiler on PATH and writes nothing under HOME or the temporary directory."""
     pytest.importorskip("setuptools", minversion="70.1")  # bdist_wheel without the wheel package
     src = tmp_path / "src"
-    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".venv", ".git", "build", "*.egg-info", "__pycache__",
-                                                               "_lckernel*", "docs", "reports", "examples", "tests"))
+    skip = shutil.ignore_patterns(".venv", ".git", "build", "*.egg-info", "__pycache__", ".*_cache", "_lckernel*",
+                                  "docs", "reports", "examples", "tests", "paper-report")
+    shutil.copytree(ROOT, src, ignore=skip)
     wheels = tmp_path / "wheels"
     # one SIMD variant (setup.py's LURIE_CERT_NO_SIMD_VARIANTS): a third of the compile time; the
     # multiversioned build is the one the editable install made, tested everywhere else
@@ -326,8 +327,8 @@ def test_wheel_is_a_platform_wheel_whose_kernel_runs_without_a_compiler(tmp_path
     assert Path(data["status"]["path"]).parent == Path(data["file"]).parent != PKG
     assert data["du"] <= 1e-9 and data["same_layers"]
     np.save(run / "x.npy", np.random.default_rng(2).uniform(-200, 200, (100, 2)))
-    out = subprocess.run([py, "-m", "lurie_cert.cli", "evaluate", str(net_files["polish"]), "--states", "x.npy", "--json"], env=env,
-                         capture_output=True, text=True, timeout=120, cwd=run)
+    out = subprocess.run([py, "-m", "lurie_cert.cli", "evaluate", str(net_files["polish"]), "--states", "x.npy",
+                          "--json"], env=env, capture_output=True, text=True, timeout=120, cwd=run)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["backend"] == "c"
     assert _tree(run / "home") == [] and _tree(run / "tmp") == []

@@ -22,13 +22,13 @@ the incremental circle certificate.
 
 from __future__ import annotations
 
-import itertools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from ._util import check_choice
 from .errors import InputError
+from .region import box_vertices as _box_vertices
 
 __all__ = [
     "DepthBound",
@@ -37,6 +37,9 @@ __all__ = [
     "apriori_depth",
     "aposteriori_bound",
     "box_vertices",
+    "RegionMax",
+    "affine_norm_max",
+    "initial_distance",
     "fixed_point_bound",
     "fixed_point_depth",
     "WHICH",
@@ -62,43 +65,223 @@ def box_vertices(lo, hi, *, max_vertices=1 << 16) -> np.ndarray:
     lo, hi = np.asarray(lo, float), np.asarray(hi, float)
     n = lo.size
     if 2 ** n > max_vertices:
-        raise InputError(f"a state box in {n} dimensions has 2^{n} vertices; give a polytope instead")
-    return np.array([np.where(bits, hi, lo) for bits in itertools.product((0, 1), repeat=n)])
+        raise InputError(f"a state box in {n} dimensions has 2^{n} vertices, more than {max_vertices} to enumerate")
+    return _box_vertices(lo, hi)
 
 
-def initial_distance_bound(net, K, P, vertices) -> float:
-    """An upper bound on ``||T_x(0) - 0||_P`` over the convex hull of ``vertices``.
+#: Boxes of at most this many states are maximised over their vertices (exact);
+#: larger ones, and every polytope and ellipsoid, by the Lagrangian relaxation.
+VERTEX_STATES = 12
 
-    ``T_x(0) = (I - K)(D σ_x(0) + ζ(x))``.  ``(I - K) ζ(x)`` is linear in x,
-    so its P-norm is convex and its maximum over a polytope sits at a
-    vertex.  When the thresholds do not depend on x (input bounds only) and
-    contain 0, ``σ_x(0) = 0`` and that is the exact maximum.  When they
-    depend on x (state constraints), ``σ_x(0) = -clip(0, lo(x), hi(x))`` is
-    bounded entrywise by interval arithmetic on the affine thresholds over
-    the box spanned by the vertices (exact for affine functions), and the
-    triangle inequality adds ``||P^1/2 (I - K) D||_2 ||σ_max||_2``.
+
+@dataclass(frozen=True)
+class RegionMax:
+    """A verified upper bound on ``max ||A x + b||_2`` over a state region.
+
+    Attributes
+    ----------
+    value : float
+        The bound (the exact maximum when ``method == "vertices"``).
+    method : {"vertices", "lagrangian"}
+        ``"vertices"``: the maximum over the box's vertices (a convex function
+        peaks at a vertex).  ``"lagrangian"``: the dual of the Shor relaxation
+        of the quadratic maximisation (see :func:`affine_norm_max`), checked in
+        numpy.
+    multipliers : (k,) array
+        For ``"lagrangian"``: the dual point ``(λ_box, μ, t)`` whose numpy
+        check gives ``value`` (stored in network files and re-checked on load);
+        empty for ``"vertices"``.
+    min_eigenvalue : float
+        The smallest eigenvalue of the dual matrix as computed (before the shift
+        that makes it positive semidefinite with margin); nan for vertices.
     """
+
+    value: float
+    method: str
+    multipliers: np.ndarray
+    min_eigenvalue: float = float("nan")
+
+    def to_json(self) -> dict:
+        return {"value": self.value, "method": self.method, "min_eigenvalue": self.min_eigenvalue,
+                "multipliers": int(np.asarray(self.multipliers).size)}
+
+
+def _as_region(region):
+    """A :class:`~lurie_cert.region.StateRegion`, or an array of polytope vertices (kept as it is)."""
+    from .region import StateRegion
+
+    if isinstance(region, StateRegion):
+        return region
+    return np.atleast_2d(np.asarray(region, float))
+
+
+def _dual_matrix(F, Cs, lam, mu, t):
+    """``blkdiag(diag(λ), t) - F - Σ μ_k C_k`` and a bound on the rounding of its entries."""
+    n1 = F.shape[0]
+    M = -F.copy()
+    size = np.abs(F).copy()
+    M[np.arange(n1 - 1), np.arange(n1 - 1)] += lam
+    M[-1, -1] += t
+    size[np.arange(n1 - 1), np.arange(n1 - 1)] += np.abs(lam)
+    size[-1, -1] += abs(t)
+    for k, C in enumerate(Cs):
+        M -= mu[k] * C
+        size += mu[k] * np.abs(C)
+    return 0.5 * (M + M.T), size
+
+
+def _check_dual(F, Cs, point):
+    """The verified bound of a dual point ``(λ, μ, t)``: ``t + Σλ + (n+1) δ``, where ``δ`` shifts the
+    matrix's smallest eigenvalue above a margin that covers the rounding of its entries and of
+    ``eigvalsh`` (Higham 2002, §3.5 and the Weyl bound for symmetric perturbations)."""
+    n = F.shape[0] - 1
+    q = len(Cs)
+    point = np.asarray(point, float).reshape(-1)
+    if point.size != n + q + 1 or not np.all(np.isfinite(point)):
+        return np.inf, -np.inf
+    lam, mu, t = np.maximum(point[:n], 0.0), np.maximum(point[n:n + q], 0.0), float(point[-1])
+    M, size = _dual_matrix(F, Cs, lam, mu, t)
+    e = float(np.linalg.eigvalsh(M)[0])
+    eps = np.finfo(float).eps
+    margin = 8.0 * (n + q + 2) * eps * float(np.linalg.norm(size)) + 1e-300
+    delta = max(0.0, margin - e)
+    # M + δ I is M with δ added to every λ_i and to t: the bound grows by (n + 1) δ
+    value = (t + float(lam.sum()) + (n + 1) * delta) * (1 + 4 * (n + 2) * eps)
+    return value, e
+
+
+def _solve_dual(F, Cs):
+    """The Shor dual ``min t + Σλ`` s.t. ``blkdiag(diag(λ), t) - F - Σ μ_k C_k ⪰ 0``, ``λ, μ >= 0``
+    (CVXPY and Clarabel through :mod:`lurie_cert._sdp`); the point, or None when refused."""
+    import cvxpy as cp
+
+    from . import _sdp
+
+    n = F.shape[0] - 1
+    q = len(Cs)
+    lam = cp.Variable(n, nonneg=True)
+    t = cp.Variable()
+    mu = cp.Variable(q, nonneg=True) if q else None
+    expr = cp.diag(cp.hstack([lam, cp.reshape(t, (1,), order="C")])) - F
+    for k, C in enumerate(Cs):
+        expr = expr - mu[k] * C
+    prob = cp.Problem(cp.Minimize(t + cp.sum(lam)), [0.5 * (expr + expr.T) >> 0])
+    run = _sdp.run(prob, "clarabel", fallback="scs")
+    if not run.ok or lam.value is None or t.value is None:
+        return None
+    parts = [np.asarray(lam.value).reshape(-1)]
+    if q:
+        parts.append(np.asarray(mu.value).reshape(-1))
+    return np.concatenate(parts + [np.array([float(t.value)])])
+
+
+def affine_norm_max(A, b, region, *, multipliers=None, vertex_states=VERTEX_STATES) -> RegionMax:
+    """A verified upper bound on ``max ||A x + b||_2`` over ``region``, polynomial in the dimension.
+
+    Parameters
+    ----------
+    A : (p, n) array
+    b : (p,) array
+    region : StateRegion or (k, n) array of polytope vertices
+    multipliers : array, optional
+        A dual point stored earlier (a network file's): checked instead of solved.
+    vertex_states : int
+        Boxes with at most this many states are maximised over their vertices.
+
+    Notes
+    -----
+    A convex function peaks at a vertex, so over a box of few states the
+    vertex maximum is exact.  Otherwise, with ``x = c + r * y`` normalising the
+    region's bounding box to ``[-1, 1]^n``, ``f(y) = ||Ã y + d||^2`` is the
+    quadratic form of ``F = [[Ã'Ã, Ã'd], [d'Ã, d'd]]`` in ``[y; 1]``, and the
+    region gives constraints ``1 - y_i^2 >= 0`` and ``[y;1]' C_k [y;1] >= 0``
+    (:meth:`~lurie_cert.region.StateRegion.quadratic_constraints`).  For
+    ``λ, μ >= 0`` and ``t`` with ``W = blkdiag(diag(λ), t) - F - Σ μ_k C_k ⪰ 0``,
+    ``f(y) <= f(y) + [y;1]' W [y;1] + Σ μ_k q_k(y) = Σ λ_i y_i^2 + t <= Σλ + t``
+    on the region: the Lagrangian (Shor) bound, the dual of the semidefinite
+    relaxation.  Over a box it is at most π/2 times the maximum (Nesterov 1998,
+    the bound for quadratic maximisation over the unit cube with a PSD form);
+    over an ellipsoid it is exact (the S-lemma, Yakubovich 1971).  The solver's
+    point is checked in numpy: the bound used is ``t + Σλ + (n+1) δ``, with
+    ``δ`` the shift that lifts ``W``'s computed smallest eigenvalue above a
+    rounding margin (adding ``δ`` to every ``λ_i`` and to ``t`` adds ``δ I``).
+    When the SDP fails, the interval bound ``||d|| + Σ_i ||Ã_i||`` is used.
+    """
+    A = np.atleast_2d(np.asarray(A, float))
+    b = np.asarray(b, float).reshape(-1)
+    reg = _as_region(region)
+    if isinstance(reg, np.ndarray):  # explicit vertices of a polytope
+        val = float(np.max(np.linalg.norm(reg @ A.T + b, axis=1)))
+        return RegionMax(val, "vertices", np.zeros(0))
+    V = reg.vertices(max_vertices=1 << vertex_states) if multipliers is None or np.size(multipliers) == 0 else None
+    if V is not None:
+        val = float(np.max(np.linalg.norm(V @ A.T + b, axis=1)))
+        return RegionMax(val, "vertices", np.zeros(0))
+    c, r, Cs = reg.quadratic_constraints()
+    At = A * r
+    d = A @ c + b
+    interval = float(np.linalg.norm(d) + np.linalg.norm(At, axis=0).sum())
+    n = reg.n
+    F = np.zeros((n + 1, n + 1))
+    F[:n, :n] = At.T @ At
+    F[:n, n] = F[n, :n] = At.T @ d
+    F[n, n] = d @ d
+    s = max(float(np.abs(F).max()), 1e-300)
+    Fs = F / s
+    point = None if multipliers is None or np.size(multipliers) == 0 else np.asarray(multipliers, float)
+    if point is None:
+        point = _solve_dual(Fs, Cs)
+    if point is None:
+        return RegionMax(interval, "interval", np.zeros(0))
+    val, e = _check_dual(Fs, Cs, point)
+    val = float(np.sqrt(max(val, 0.0) * s)) * (1 + 1e-15)
+    if not np.isfinite(val):
+        return RegionMax(interval, "interval", np.zeros(0))
+    return RegionMax(val, "lagrangian", np.asarray(point, float), float(e))
+
+
+def initial_distance(net, K, P, region, *, multipliers=None) -> RegionMax:
+    """A verified upper bound on ``||T_x(0) - 0||_P`` over ``region`` (see :func:`initial_distance_bound`)."""
     p = net.n_units
     I = np.eye(p)
-    X = np.atleast_2d(vertices)
+    reg = _as_region(region)
     R = _sqrtm_psd(P)
-    lin = float(np.max(np.linalg.norm((net.zeta(X) @ (I - K).T) @ R, axis=1)))
+    RIK = R @ (I - K)
+    Zx, z0 = np.asarray(net.Zx), np.asarray(net.z0)
     lox, hix = np.asarray(net.lox), np.asarray(net.hix)
     lo0, hi0 = np.asarray(net.lo0), np.asarray(net.hi0)
     if not net.state_dependent:
         sig0 = -np.clip(np.zeros(p), lo0, hi0)  # σ(0), constant in x
-        if not np.any(sig0):
-            return lin
-        return float(np.max(np.linalg.norm((np.broadcast_to(sig0 @ net.D.T, (X.shape[0], p))
-                                            + net.zeta(X)) @ (I - K).T @ R, axis=1)))
-    c, r = 0.5 * (X.max(axis=0) + X.min(axis=0)), 0.5 * (X.max(axis=0) - X.min(axis=0))
+        return affine_norm_max(RIK @ Zx, RIK @ (np.asarray(net.D) @ sig0 + z0), reg, multipliers=multipliers)
+    lin = affine_norm_max(RIK @ Zx, RIK @ z0, reg, multipliers=multipliers)
+    if isinstance(reg, np.ndarray):
+        blo, bhi = reg.min(axis=0), reg.max(axis=0)
+    else:
+        blo, bhi = reg.lo, reg.hi
+    c, r = 0.5 * (bhi + blo), 0.5 * (bhi - blo)
     with np.errstate(invalid="ignore"):
         lo_max = np.where(np.isfinite(lo0), lo0 + lox @ c + np.abs(lox) @ r, -np.inf)
         hi_min = np.where(np.isfinite(hi0), hi0 + hix @ c - np.abs(hix) @ r, np.inf)
-    # |σ_i(0)| = max(lo_i, 0) + max(-hi_i, 0) (lo <= hi), maximised over the box
+    # |σ_i(0)| = max(lo_i, 0) + max(-hi_i, 0) (lo <= hi), maximised over the bounding box
     sig_max = np.maximum(lo_max, 0.0) + np.maximum(-hi_min, 0.0)
-    gain = float(np.linalg.norm(R @ (I - K) @ np.asarray(net.D), 2))
-    return lin + gain * float(np.linalg.norm(sig_max))
+    gain = float(np.linalg.norm(RIK @ np.asarray(net.D), 2))
+    return replace(lin, value=lin.value + gain * float(np.linalg.norm(sig_max)))
+
+
+def initial_distance_bound(net, K, P, vertices) -> float:
+    """An upper bound on ``||T_x(0) - 0||_P`` over a region (or the convex hull of ``vertices``).
+
+    ``T_x(0) = (I - K)(D σ_x(0) + ζ(x))``.  ``(I - K) ζ(x)`` is affine in x,
+    so its P-norm is convex: its maximum over a box of few states sits at a
+    vertex, and elsewhere it is bounded by :func:`affine_norm_max`.  When the
+    thresholds do not depend on x (input bounds only), ``σ_x(0)`` is constant
+    and the whole of ``T_x(0)`` is affine.  When they depend on x (state
+    constraints), ``σ_x(0) = -clip(0, lo(x), hi(x))`` is bounded entrywise by
+    interval arithmetic on the affine thresholds over the region's bounding
+    box (exact for affine functions), and the triangle inequality adds
+    ``||P^1/2 (I - K) D||_2 ||σ_max||_2``.
+    """
+    return initial_distance(net, K, P, vertices).value
 
 
 @dataclass(frozen=True)
@@ -121,6 +304,9 @@ class DepthBound:
         ``max ||T(0)||_P`` over the region.
     gains : array
         ``c_k`` with ``|Δu_k| <= c_k ||Δv||_P`` over the inputs bounded.
+    region_bound : RegionMax or None
+        How ``initial_distance`` was bounded over the region (vertices, or the
+        verified Lagrangian bound and its dual point).
     """
 
     depth: int
@@ -131,6 +317,7 @@ class DepthBound:
     initial_distance: float
     gains: np.ndarray
     which: str
+    region_bound: RegionMax | None = None
 
     def summary(self) -> str:
         what = "first move" if self.which == "first" else "input sequence"
@@ -149,17 +336,20 @@ class DepthBound:
             "error_bound": self.error_bound,
             "initial_distance": self.initial_distance,
             "which": self.which,
+            "region_bound": None if self.region_bound is None else self.region_bound.to_json(),
         }
 
 
-def apriori_depth(net, K, P, rate, vertices, tol, *, which="first", step_bound=None) -> DepthBound:
+def apriori_depth(net, K, P, rate, region, tol, *, which="first", step_bound=None,
+                  multipliers=None) -> DepthBound:
     """Smallest J with the a priori bound on the control error ``<= tol``.
 
     Parameters
     ----------
     net : ImplicitNetwork
     K, P : arrays; the gain and the circle Lyapunov matrix certified at ``rate``
-    vertices : (k, n) vertices of the state polytope
+    region : StateRegion, or (k, n) vertices of a state polytope
+        Where the bound must hold (:mod:`lurie_cert.region`).
     tol : float
     which : {"first", "sequence"}
         Bound the first control move only, or the whole input sequence.
@@ -167,6 +357,9 @@ def apriori_depth(net, K, P, rate, vertices, tol, *, which="first", step_bound=N
         ``max ||ζ(x+) - ζ(x)||`` type bound used for the warm-start depth: the
         P-norm of the change of the layer map between consecutive states,
         ``||(I-K) Zx (x+ - x)||_P``.  When given, ``warm_depth`` is computed.
+    multipliers : array, optional
+        A stored dual point of the region bound (:func:`affine_norm_max`),
+        checked in numpy instead of solving the relaxation again.
     """
     check_choice(which, WHICH, "which")
     if not (0 < rate < 1):
@@ -176,7 +369,8 @@ def apriori_depth(net, K, P, rate, vertices, tol, *, which="first", step_bound=N
     rows = slice(0, net.m) if which == "first" else slice(None)
     gains = input_error_gains(np.asarray(net.Wf)[rows], P)
     c = float(gains.max())
-    r0 = initial_distance_bound(net, K, P, vertices)
+    rb = initial_distance(net, K, P, region, multipliers=multipliers)
+    r0 = rb.value
     # ||w_J - v*||_P <= rate^J r0 / (1 - rate);  |Δu| <= c * that
     total = c * r0 / (1.0 - rate)
     if total <= tol:
@@ -195,7 +389,7 @@ def apriori_depth(net, K, P, rate, vertices, tol, *, which="first", step_bound=N
         drift = step_bound / (1 - rate)
         warm = 0 if drift == 0 else int(np.ceil(np.log(eps / (eps + drift)) / np.log(rate)))
         warm = min(warm, depth)
-    return DepthBound(depth, warm, float(rate), float(tol), float(bound), r0, gains, which)
+    return DepthBound(depth, warm, float(rate), float(tol), float(bound), r0, gains, which, rb)
 
 
 def aposteriori_bound(net, P, rate, V_last, V_prev, *, which="first") -> np.ndarray:
@@ -217,7 +411,8 @@ def fixed_point_bound(problem, net, box_lo, box_hi) -> np.ndarray | None:
     condition ``H u* + F x + g' ν = 0`` gives ``ν = -g'^{-1}(H u* + F x)``,
     affine in ``(u*, x)`` over the box ``U^N x X``, so each ``|ν_i|`` is
     maximised at a vertex; then ``v* = D ν + ζ(x)`` is bounded entrywise.
-    Returns ``None`` when these conditions do not hold.
+    Returns ``None`` when these conditions do not hold.  For a polytope or
+    an ellipsoid of states, pass its bounding box (a superset: still a bound).
     """
     from .mpc import MPCProblem
 

@@ -145,6 +145,9 @@ class BuildResult:
             "scaling": b.net.scaling, "scale": np.asarray(b.net.scale).tolist(),
             "formulation": b.net.formulation, "units": int(b.net.n_units),
             "state_box": [np.asarray(b.region_lo).tolist(), np.asarray(b.region_hi).tolist()],
+            "state_region": b.state_region.to_json(),
+            "region_multipliers": (None if b.region_multipliers is None
+                                   else np.asarray(b.region_multipliers).tolist()),
             "polish": b.polish.to_json(), "chosen": self.chosen, "candidates": list(self.candidates),
             "check": self.check, **self.extra,
         }
@@ -163,7 +166,7 @@ class BuildResult:
                 f"layers on average; every reported bound held against the exact MPC",
                 "  evaluate counts the uncertified states (exit 1) or solves them exactly with "
                 "--fallback exact"])
-        box = ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(b.region_lo, b.region_hi))
+        box = b.state_region.describe()
         lines = [f"CERTIFIED network: {b.net.n_units} units ({b.net.formulation}, {b.net.scaling} "
                  f"scaling), gain {c['gain']}",
                  f"  certificate: circle rate {b.rate:.6g} (vertex lower bound {c['lower_bound']:.6g}); "
@@ -251,6 +254,32 @@ def _work(net, K, schedule_result, problem_sizes):
 
 
 _MEASURE_CAP = 4096  # layers run on the samples to measure a network without a certificate
+#: Extreme points of the region among the checked states: every vertex of a box of at most
+#: 12 states, else this many random vertices (LP vertices of a polytope, boundary points of an ellipsoid).
+_EXTREME_POINTS = 1024
+
+
+def _region_iv(region, box_lo, box_hi, n):
+    """The region of a build as a :class:`~lurie_cert.region.StateRegion` of ``n`` states."""
+    from .region import StateRegion
+
+    if region is not None:
+        if box_lo is not None or box_hi is not None:
+            raise InputError("give either a state box (box_lo, box_hi) or a region, not both")
+        if not isinstance(region, StateRegion):
+            raise InputError(f"region must be a StateRegion, found {type(region).__name__}")
+        if region.n != n:
+            raise InputError(f"the state region has {region.n} states, the problem {n}")
+        return region
+    if box_lo is None or box_hi is None:
+        raise InputError("a build needs a state region: box_lo and box_hi, or region")
+    box_lo = np.asarray(box_lo, float).reshape(-1)
+    box_hi = np.asarray(box_hi, float).reshape(-1)
+    if box_lo.shape != (n,) or box_hi.shape != (n,):
+        raise InputError(f"the state box needs {n} intervals, found {box_lo.size}")
+    if not (np.all(np.isfinite(box_lo)) and np.all(np.isfinite(box_hi))) or np.any(box_lo > box_hi):
+        raise InputError("the state box must be finite with lo <= hi")
+    return StateRegion.box(box_lo, box_hi)
 
 
 def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say):
@@ -359,8 +388,8 @@ def soft_violation_bound(problem, weight, box_lo, box_hi) -> tuple[float, dict]:
         "how": "weight ||s*||^2 <= f_hard*(x) - f_unc*(x), maximised over the box at its vertices"}
 
 
-def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling="auto",
-                  structure="full", check_samples=2000, cache_samples=None, seed=0,
+def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formulation="merged",
+                  scaling="auto", structure="full", check_samples=2000, cache_samples=None, seed=0,
                   soft=None, progress=None) -> BuildResult:
     """Build a network with a certified depth and the cheapest measured work; raise if it cannot.
 
@@ -370,15 +399,22 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     tol : float
         Bound on the first-move error ``|u_J - u*|_inf`` over the box.
     box_lo, box_hi : (n,) arrays
-        The state box over which the depth bound is certified.
+        The state box over which the depth bound is certified (or ``region``).
+    region : StateRegion, optional
+        A box, polytope or ellipsoid of states instead of ``box_lo, box_hi``
+        (:mod:`lurie_cert.region`).  The depth's region bound is exact at the
+        vertices of a box of at most 12 states, and otherwise the verified
+        Lagrangian bound of :func:`lurie_cert.bounds.affine_norm_max`.
     formulation : {"merged", "paper"}
     scaling : {"auto", "jacobi", "none"}
         ``"auto"`` tries Jacobi and both minimum-condition scalings.
     structure : {"full", "diagonal", "scalar"}
         The gains allowed.
     check_samples : int
-        Random states of the box (besides its vertices) for the measured
-        work and the check against the exact MPC.
+        Random states of the region (besides extreme points: all vertices of
+        a box of at most 12 states, else random vertices, LP vertices of a
+        polytope or boundary points of an ellipsoid) for the measured work
+        and the check against the exact MPC.
     soft : float, optional
         Make the state (and other general) bounds soft, penalised by
         ``soft * s²`` (``lurie_cert.mpc.soften``): the network is then
@@ -404,10 +440,11 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
 
     _check_options(formulation, scaling, structure)
     say = progress or (lambda s: None)
-    box_lo = np.asarray(box_lo, float).reshape(-1)
-    box_hi = np.asarray(box_hi, float).reshape(-1)
     if not (np.isfinite(tol) and tol > 0):
         raise InputError(f"the tolerance must be positive and finite, found {tol}")
+    probe = implicit_network(problem, formulation=formulation, scaling="none")
+    region = _region_iv(region, box_lo, box_hi, probe.n)
+    box_lo, box_hi = region.lo, region.hi
     soft_info = None
     if soft is not None:
         from .mpc import soften
@@ -419,27 +456,27 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
         say(f"build: {n_soft} bounds made soft (weight {soft:g}); bounding their violation over the box")
         bound, detail = soft_violation_bound(hard, soft, box_lo, box_hi)
         soft_info = {"weight": float(soft), "softened_bounds": int(n_soft), "violation_bound": bound, **detail}
-    probe = implicit_network(problem, formulation=formulation, scaling="none")
-    if box_lo.shape != (probe.n,) or box_hi.shape != (probe.n,):
-        raise InputError(f"the state box needs {probe.n} intervals, found {box_lo.size}")
-    if not (np.all(np.isfinite(box_lo)) and np.all(np.isfinite(box_hi))) or np.any(box_lo > box_hi):
-        raise InputError("the state box must be finite with lo <= hi")
+        probe = implicit_network(problem, formulation=formulation, scaling="none")
     obs = obstruction(probe)
     from .mpc import MPCProblem, as_qp
 
     qp = as_qp(problem)
     mpc = problem if isinstance(problem, MPCProblem) else None
     rng = np.random.default_rng(seed)
-    X = np.vstack([box_vertices(box_lo, box_hi), rng.uniform(box_lo, box_hi, size=(int(check_samples), box_lo.size))])
+    extreme = region.extreme_points(rng, _EXTREME_POINTS)
+    X = np.vstack([extreme, region.sample(rng, int(check_samples))])
     n_cache = 5 * int(check_samples) if cache_samples is None else int(cache_samples)
-    Xc = rng.uniform(box_lo, box_hi, size=(n_cache, box_lo.size))
+    Xc = region.sample(rng, n_cache)
+    n_cache = Xc.shape[0]
     say(f"build: exact MPC at {X.shape[0] + n_cache} sampled states")
     U_star = np.asarray(solve_exact(qp, X, raise_infeasible=True).u)[:, : qp.m]
     Vc = fixed_point(probe, Xc)[0] if n_cache else None
     optimal = unit_pattern(Vc, *probe.thresholds(Xc)) if n_cache else None
-    vertices = box_vertices(box_lo, box_hi)
     if obs is not None:
-        return _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say)
+        res = _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say)
+        if region.kind == "box":
+            return res
+        return replace(res, built=replace(res.built, region=region))
     rows, ok_rows, bases = [], [], []
     for label, net in _candidates(qp, formulation, scaling, structure):
         D = np.asarray(net.D)
@@ -450,12 +487,14 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
                 rows.append({"scaling": label, "gain": gname, "certified": False})
                 continue
             rate, lb, P, T = cert
-            bound = apriori_depth(net, K, P, rate, vertices, tol)
+            bound = apriori_depth(net, K, P, rate, region, tol)
+            rb = bound.region_bound
             base = BuiltNetwork(net=net, gain=K, depth=bound.depth, tol=float(tol), region_lo=box_lo,
                                 region_hi=box_hi, rate=rate, error_bound=bound.error_bound, P=P, T=T,
-                                problem=mpc)
+                                problem=mpc, region=None if region.kind == "box" else region,
+                                region_multipliers=rb.multipliers if rb.multipliers.size else None)
             bases.append(({"scaling": label, "gain": gname, "certified": True, "rate": rate,
-                           "lower_bound": lb, "depth": int(bound.depth),
+                           "lower_bound": lb, "depth": int(bound.depth), "region_bound": rb.method,
                            "layer_cost": _layer_cost(net.n_units, K)}, base, {}))
 
     firsts = sorted({sched.first for sched in SCHEDULES})
@@ -487,7 +526,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
             ok_rows.append((row, cand, res, err))
         return row["work"] if row["uncertified"] == 0 else np.inf
 
-    n_vert = vertices.shape[0]
+    n_vert = extreme.shape[0]
     measure_rows = np.arange(n_vert, n_vert + min(int(check_samples), 1000))
     if measure_rows.size == 0:
         measure_rows = np.arange(X.shape[0])

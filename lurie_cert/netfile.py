@@ -1,7 +1,7 @@
 """Network files: self-contained, re-derived on load, never pickled.
 
-A network file (``.npz``, format version 2) stores the *source* of the
-network, not its weights:
+A network file (``.npz``, format version 3; version 2 files, whose region
+is a box, still load) stores the *source* of the network, not its weights:
 
 * the MPC problem (A, B, Q, R, P, N and the bounds), or the raw QP
   (H, F, G, S_u, w) when it was built from one;
@@ -13,6 +13,10 @@ network, not its weights:
   e.g. state constraints: ``depth`` is a cap met on sampled states and every
   evaluation is certified at run time by the polish, or counted as
   uncertified);
+* the state region of the claim: a box, a polytope ``H x <= h`` or an
+  ellipsoid (:mod:`lurie_cert.region`), with the dual point of its
+  Lagrangian bound where the depth used one
+  (:func:`lurie_cert.bounds.affine_norm_max`);
 * the polish schedule, and provenance (how it was built; informational).
 
 Loading re-derives everything else, in numpy alone: the condensed QP, the
@@ -47,7 +51,9 @@ __all__ = ["BuiltNetwork", "PolishSchedule", "save_network", "load_network", "Ev
            "verify_network_certificate", "check_network_file", "FORMAT", "VERSION"]
 
 FORMAT = "lurie-cert-network"
-VERSION = 2
+VERSION = 3
+#: Versions this code reads: 2 (the region is the box region_lo, region_hi) and 3.
+READ_VERSIONS = (2, 3)
 CLAIMS = ("certified", "measured")
 _LMI_MARGIN = 1e-9
 _MPC_FIELDS = ("A", "B", "Q", "R", "Pcost", "N", "u_min", "u_max", "x_min", "x_max")
@@ -58,6 +64,9 @@ FIELDS = frozenset({
     "error_bound", "P", "T", "region_lo", "region_hi", "polish", "labels_json", "cache_keys",
     "cache_lists", "cache_sets", "provenance_json", "source", "sha256", "signature",
     *_MPC_FIELDS, *_QP_FIELDS})
+#: Fields format version 3 adds: the region's kind and data, and the dual point of its bound.
+REGION_FIELDS = ("region_kind", "region_H", "region_h", "region_center", "region_E", "region_multipliers")
+FIELDS_V3 = FIELDS | frozenset(REGION_FIELDS)
 
 
 def scaling_name_check(name, base, scale) -> tuple[bool | None, str]:
@@ -130,7 +139,7 @@ class BuiltNetwork:
         ``"certified"``) or the cap met on sampled states (``"measured"``).
     tol : float
         The tolerance on the first move's error that ``depth`` was chosen for.
-    region_lo, region_hi : (n,) the state box of the claim
+    region_lo, region_hi : (n,) the state box of the claim (the bounding box of ``region``)
     claim : {"certified", "measured"}
     rate, error_bound, P, T :
         The circle certificate (claim ``"certified"``), else None.
@@ -141,6 +150,12 @@ class BuiltNetwork:
         guesses for the polish, re-derived on load from the stored patterns.
     provenance : dict
         How the network was built (informational; not re-derivable).
+    region : StateRegion or None
+        The region of the claim (:mod:`lurie_cert.region`); None means the box
+        ``[region_lo, region_hi]``.
+    region_multipliers : array or None
+        The dual point of the region bound of the depth, where it is a
+        Lagrangian bound (re-checked on load).
     """
 
     net: object
@@ -158,6 +173,15 @@ class BuiltNetwork:
     polish: PolishSchedule = field(default_factory=PolishSchedule)
     cache: object | None = None
     provenance: dict = field(default_factory=dict)
+    region: object | None = None
+    region_multipliers: np.ndarray | None = None
+
+    @property
+    def state_region(self):
+        """The region of the claim as a :class:`~lurie_cert.region.StateRegion`."""
+        from .region import StateRegion
+
+        return self.region if self.region is not None else StateRegion.box(self.region_lo, self.region_hi)
 
     @property
     def n(self) -> int:
@@ -172,6 +196,9 @@ class BuiltNetwork:
         return self.claim == "certified"
 
     def in_region(self, X) -> np.ndarray:
+        """Whether each state lies in the region of the claim (absolute slack 1e-12)."""
+        if self.region is not None and self.region.kind != "box":
+            return self.region.contains(X)
         X = np.atleast_2d(X)
         return np.all((X >= self.region_lo - 1e-12) & (X <= self.region_hi + 1e-12), axis=1)
 
@@ -190,6 +217,7 @@ class BuiltNetwork:
                "scale": np.asarray(net.scale).tolist(), "units": int(net.n_units),
                "depth": int(self.depth), "tol": float(self.tol),
                "region": [np.asarray(self.region_lo).tolist(), np.asarray(self.region_hi).tolist()],
+               "state_region": self.state_region.to_json(),
                "gain": np.asarray(self.gain).tolist(), "polish": self.polish.to_json()}
         if self.certified:
             out.update({"multiplier": "circle", "rate": float(self.rate),
@@ -230,6 +258,16 @@ class BuiltNetwork:
             "cache_sets": (self.cache.sets if self.cache is not None else np.zeros((0, net.n_units))).astype(np.int8),
             "provenance_json": np.array(json.dumps(self.provenance, sort_keys=True, default=str)),
         }
+        reg = self.state_region
+        n = net.n
+        d.update({
+            "region_kind": np.array(reg.kind),
+            "region_H": np.asarray(reg.H if reg.kind == "polytope" else np.zeros((0, n)), float),
+            "region_h": np.asarray(reg.h if reg.kind == "polytope" else np.zeros(0), float),
+            "region_center": np.asarray(reg.center if reg.kind == "ellipsoid" else np.zeros(0), float),
+            "region_E": np.asarray(reg.E if reg.kind == "ellipsoid" else np.zeros((0, 0)), float),
+            "region_multipliers": np.asarray(self.region_multipliers if self.region_multipliers is not None
+                                             else np.zeros(0), float).reshape(-1)})
         if self.problem is not None:
             p = self.problem
             d["source"] = np.array("mpc")
@@ -286,14 +324,23 @@ def _digest(d):
     return h.hexdigest()
 
 
-def _recheck_depth(net, K, P, rate, lo, hi, tol, depth, eb, *, region, claimant):
-    """The a priori depth and error bound recomputed from K, P, the rate, the box and tol, against
+def _recheck_depth(net, K, P, rate, state_region, tol, depth, eb, *, region, claimant, multipliers=None):
+    """The a priori depth and error bound recomputed from K, P, the rate, the region and tol, against
     the claimed ``depth`` and ``eb`` (a network file's, or a certificate document's); refused
-    (:class:`_Refused`, naming the field) unless they agree.  Returns the recomputed bound."""
+    (:class:`_Refused`, naming the field) unless they agree.  Returns the recomputed bound.
+
+    A stored dual point of the region bound (``multipliers``) is checked in numpy, not re-solved; a
+    box stored without one (format version 2, up to 16 states) is maximised over its vertices, as
+    it was built."""
     from .bounds import apriori_depth, box_vertices
 
     try:
-        b = apriori_depth(net, K, P, rate, box_vertices(lo, hi), tol)
+        if (multipliers is None or np.size(multipliers) == 0) and state_region.kind == "box" \
+                and state_region.n <= 16:
+            where = box_vertices(state_region.lo, state_region.hi)
+        else:
+            where = state_region
+        b = apriori_depth(net, K, P, rate, where, tol, multipliers=multipliers)
     except InputError as exc:
         raise _Refused("depth", f"the a priori bound cannot be recomputed ({exc})") from None
     if b.depth != depth:
@@ -424,17 +471,17 @@ def check_network_arrays(d, *, public_key=None, checks=None) -> tuple:
     if _text(d, "format") != FORMAT:
         raise _Refused("format", f"not a lurie-cert network file (format {str(d.get('format'))!r})")
     version = _integer(d, "version")
-    if version != VERSION:
-        raise _Refused("version", f"format version {version} is not supported (this is version {VERSION}; "
-                                  "rebuild the network)")
+    if version not in READ_VERSIONS:
+        raise _Refused("version", f"format version {version} is not supported (this code reads versions "
+                                  f"{', '.join(map(str, READ_VERSIONS))}; rebuild the network)")
     if _text(d, "sha256") != _digest(d):
         raise _Refused("sha256", "checksum mismatch (the file is corrupt or was edited)")
     checks.append(("digest", True, "SHA-256 matches (protects against corruption, not a forger)"))
-    unknown = sorted(set(d) - FIELDS)
+    unknown = sorted(set(d) - (FIELDS if version == 2 else FIELDS_V3))
     if unknown:
-        raise _Refused(unknown[0], f"is not a field of format version 2 (unknown field(s): {', '.join(unknown)}); "
-                                   "nothing reads it, so it can only mislead")
-    checks.append(("fields", True, f"{len(d)} fields, all of format version 2"))
+        raise _Refused(unknown[0], f"is not a field of format version {version} (unknown field(s): "
+                                   f"{', '.join(unknown)}); nothing reads it, so it can only mislead")
+    checks.append(("fields", True, f"{len(d)} fields, all of format version {version}"))
     if "signature" in d or public_key is not None:
         checks.append(_check_signature(d, public_key))
     problem, net = _rebuild(d, checks)
@@ -452,6 +499,10 @@ def check_network_arrays(d, *, public_key=None, checks=None) -> tuple:
     lo, hi = _num(d, "region_lo", shape=(n,)), _num(d, "region_hi", shape=(n,))
     if np.any(lo > hi):
         raise _Refused("region_lo", "exceeds region_hi")
+    state_region, multipliers = _region(d, version, lo, hi, n)
+    if state_region.kind != "box":
+        checks.append(("region", True, f"{state_region.describe()}, non-empty and bounded (LPs); its "
+                                       "bounding box matches region_lo, region_hi"))
     pol = _num(d, "polish", shape=(3,))
     if np.any(pol != np.round(pol)) or pol[0] < 1 or pol[1] < 1 or pol[2] < 0 or pol[2] > 1000:
         raise _Refused("polish", f"bad schedule {pol.tolist()}")
@@ -470,7 +521,9 @@ def check_network_arrays(d, *, public_key=None, checks=None) -> tuple:
     P = _num(d, "P", shape=(p, p), allow_nan=True)
     T = _num(d, "T", shape=(p,), allow_nan=True)
     kw = dict(net=net, gain=K, depth=depth, tol=tol, region_lo=lo, region_hi=hi, claim=claim,
-              problem=problem, polish=schedule, cache=cache, provenance=provenance)
+              problem=problem, polish=schedule, cache=cache, provenance=provenance,
+              region=None if state_region.kind == "box" else state_region,
+              region_multipliers=multipliers if np.size(multipliers) else None)
     if claim == "measured":
         if not (np.isnan(rate_a) and np.isnan(eb_a) and np.all(np.isnan(P)) and np.all(np.isnan(T))):
             raise _Refused("claim", "a measured network carries no rate, P, T or error bound")
@@ -489,10 +542,44 @@ def check_network_arrays(d, *, public_key=None, checks=None) -> tuple:
     checks.append(("Lyapunov", True, f"P positive definite (smallest eigenvalue "
                                      f"{margins.get('lyapunov', float('nan')):.3g})"))
     checks.append(("multiplier", True, f"T >= 0 (smallest entry {float(T.min()):.3g})"))
-    b = _recheck_depth(net, K, P, rate, lo, hi, tol, depth, eb, region="region", claimant="file")
+    b = _recheck_depth(net, K, P, rate, state_region, tol, depth, eb, region="region", claimant="file",
+                       multipliers=multipliers)
+    how = ("its vertices" if b.region_bound is None or b.region_bound.method == "vertices" else
+           f"the stored dual point of its Lagrangian bound, checked in numpy (smallest eigenvalue "
+           f"{b.region_bound.min_eigenvalue:.2g} before the margin shift)")
     checks.append(("depth", True, f"a priori depth {depth} recomputed: error bound {b.error_bound:.3g} "
-                                  f"<= tol {tol:g} over the region"))
+                                  f"<= tol {tol:g} over the region ({how})"))
     return BuiltNetwork(**kw, rate=rate, error_bound=eb, P=P, T=T), checks
+
+
+def _region(d, version, lo, hi, n):
+    """The file's region (a box for format version 2) and the stored dual point of its bound."""
+    from .region import REGION_KINDS, StateRegion
+
+    if version == 2:
+        return StateRegion.box(lo, hi), np.zeros(0)
+    kind = _text(d, "region_kind")
+    if kind not in REGION_KINDS:
+        raise _Refused("region_kind", f"unknown region kind {kind!r}")
+    mult = _num(d, "region_multipliers")
+    if mult.ndim != 1:
+        raise _Refused("region_multipliers", "must be a vector")
+    try:
+        if kind == "box":
+            reg = StateRegion.box(lo, hi)
+        elif kind == "polytope":
+            reg = StateRegion.polytope(_num(d, "region_H"), _num(d, "region_h"), where="region")
+        else:
+            reg = StateRegion.ellipsoid(_num(d, "region_center"), _num(d, "region_E"), where="region")
+    except InputError as exc:
+        raise _Refused(f"region_{kind}", str(exc)) from None
+    if reg.n != n:
+        raise _Refused("region_kind", f"the {kind} has {reg.n} states, the problem {n}")
+    if kind != "box":
+        scale = 1e-6 * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+        if np.any(np.abs(reg.lo - lo) > scale) or np.any(np.abs(reg.hi - hi) > scale):
+            raise _Refused("region_lo", f"is not the bounding box of the stored {kind}")
+    return reg, mult
 
 
 def _cache(d, net):

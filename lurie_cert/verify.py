@@ -65,6 +65,10 @@ informational and reported so):
 ``depth``, ``tol``, ``error_bound``, ``state_box`` (optional; ``build``)
     The a priori depth for tolerance ``tol`` over the box ``[lo, hi]``,
     recomputed by :func:`lurie_cert.bounds.apriori_depth` (circle only).
+    With ``state_region`` (``kind`` ``"box"``, ``"polytope"`` with ``H``,
+    ``h`` or ``"ellipsoid"`` with ``center``, ``E``; :mod:`lurie_cert.region`)
+    the depth is over that region instead, and ``region_multipliers`` (if
+    any) is the dual point of its Lagrangian bound, checked in numpy.
 ``region`` (optional; regional certificates of state-constrained problems)
     ``active_sets``: per active set met on sampled states, the indices of
     its active units (``active_units``) and degenerate units
@@ -497,18 +501,36 @@ def _verify_depth(doc, net, K, P, rate, order, checks, claim):
     depth = _scalar(doc, "depth")
     tol = _scalar(doc, "tol")
     eb = _scalar(doc, "error_bound")
-    box = doc.get("state_box")
-    if not (isinstance(box, list) and len(box) == 2):
-        raise _Refused("state_box", "must be [lo, hi]")
-    lo = _array({"lo": box[0]}, "lo", shape=(net.n,), where="state_box")
-    hi = _array({"hi": box[1]}, "hi", shape=(net.n,), where="state_box")
-    if np.any(lo > hi):
-        raise _Refused("state_box", "lo exceeds hi")
+    from .region import StateRegion, region_from_mapping
+
     if not tol > 0:
         raise _Refused("tol", "must be positive")
-    b = _recheck_depth(net, K, P, rate, lo, hi, tol, depth, eb, region="box", claimant="document")
+    spec = doc.get("state_region")
+    mult = None
+    if spec is not None and not (isinstance(spec, dict) and spec.get("kind") == "box"):
+        if not isinstance(spec, dict) or spec.get("kind") not in ("polytope", "ellipsoid"):
+            raise _Refused("state_region", "must be an object with kind box, polytope or ellipsoid")
+        keys = ("H", "h") if spec["kind"] == "polytope" else ("center", "E")
+        try:
+            reg = region_from_mapping({spec["kind"]: {k: spec.get(k) for k in keys}}, net.n,
+                                      where="state_region")
+        except InputError as exc:
+            raise _Refused("state_region", str(exc)) from None
+        what = spec["kind"]
+    else:
+        box = doc.get("state_box")
+        if not (isinstance(box, list) and len(box) == 2):
+            raise _Refused("state_box", "must be [lo, hi]")
+        lo = _array({"lo": box[0]}, "lo", shape=(net.n,), where="state_box")
+        hi = _array({"hi": box[1]}, "hi", shape=(net.n,), where="state_box")
+        if np.any(lo > hi):
+            raise _Refused("state_box", "lo exceeds hi")
+        reg, what = StateRegion.box(lo, hi), "box"
+    if doc.get("region_multipliers") is not None:
+        mult = _array(doc, "region_multipliers")
+    b = _recheck_depth(net, K, P, rate, reg, tol, depth, eb, region=what, claimant="document", multipliers=mult)
     checks.append(("depth", True, f"a priori depth {b.depth} recomputed: error bound {b.error_bound:.3g} <= tol "
-                                  f"{tol:g} over the box"))
+                                  f"{tol:g} over the {what}"))
     claim.update({"depth": int(b.depth), "tol": tol, "error_bound": eb})
 
 
@@ -609,7 +631,8 @@ def verify_network_file(path, *, public_key=None, problem=None, arrays=None) -> 
     claim = {"kind": "network file", "claim": built.claim, "fingerprint": fp, "depth": int(built.depth), "tol": float(built.tol),
              "units": int(built.net.n_units), "formulation": built.net.formulation,
              "scaling": built.net.scaling,
-             "region": [np.asarray(built.region_lo).tolist(), np.asarray(built.region_hi).tolist()]}
+             "region": [np.asarray(built.region_lo).tolist(), np.asarray(built.region_hi).tolist()],
+             "state_region": built.state_region.to_json()}
     if built.certified:
         claim.update({"rate": float(built.rate), "error_bound": float(built.error_bound)})
     return Verification(True, "network file", str(path), tuple(checks), tuple(unverified), None, claim)

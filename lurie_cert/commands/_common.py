@@ -7,7 +7,8 @@ import numpy as np
 from ..errors import InputError
 from ..io import load_matrix
 
-__all__ = ["add_json", "add_soft", "soft_problem", "gain_option", "gain_value", "parse_gain", "parse_box", "fmt_matrix"]
+__all__ = ["add_json", "add_soft", "soft_problem", "gain_option", "gain_value", "parse_gain", "parse_box",
+           "add_region", "state_region", "fmt_matrix"]
 
 
 def add_json(parser):
@@ -123,6 +124,31 @@ def parse_box(text, n):
         lo.append(a)
         hi.append(b)
     return np.array(lo), np.array(hi)
+
+
+def add_region(p, *, box_help, required=False):
+    """``--state-box lo:hi,...`` and ``--state-region FILE.toml`` (one of them; ``required``: exactly one)."""
+    p.add_argument("--state-box", metavar="lo:hi,lo:hi,...", help=box_help)
+    p.add_argument("--state-region", metavar="REGION.toml",
+                   help="a region file instead of --state-box: [polytope] H, h (H x <= h) or [ellipsoid] "
+                        "center, E ((x - center)' E (x - center) <= 1)")
+    p.set_defaults(_region_required=required)
+
+
+def state_region(args, n):
+    """The :class:`~lurie_cert.region.StateRegion` of ``--state-box`` or ``--state-region``, or None."""
+    from ..region import StateRegion, load_region
+
+    box, path = getattr(args, "state_box", None), getattr(args, "state_region", None)
+    if box and path:
+        raise InputError("give --state-box or --state-region, not both")
+    if path:
+        return load_region(path, n)
+    if box:
+        return StateRegion.box(*parse_box(box, n))
+    if getattr(args, "_region_required", False):
+        raise InputError("a state region is required: --state-box lo:hi,... or --state-region REGION.toml")
+    return None
 
 
 def fmt_matrix(M, digits=6):

@@ -1,4 +1,4 @@
-"""``lurie-cert build``: a network file with a certified depth for a tolerance over a box of states."""
+"""``lurie-cert build``: a network file with a certified depth for a tolerance over a region of states."""
 
 import numpy as np
 
@@ -6,7 +6,7 @@ from ..errors import InputError
 from ..io import load_problem
 from ..netfile import save_network
 from . import Outcome
-from ._common import add_json, add_soft, parse_box, progress_printer
+from ._common import add_json, add_region, add_soft, progress_printer, state_region
 
 __all__ = ["register", "run"]
 
@@ -21,8 +21,8 @@ def register(sub):
     p.add_argument("problem", metavar="PROBLEM", help="MPC problem (.toml, .npz, .mat) or raw [qp]")
     p.add_argument("--tol", type=float, required=True,
                    help="bound on the first-move error |u - u*|_inf (required)")
-    p.add_argument("--state-box", required=True, metavar="lo:hi,lo:hi,...",
-                   help="the box of states over which the depth is certified (required)")
+    add_region(p, box_help="the box of states over which the depth is certified (this or --state-region "
+                           "is required)", required=True)
     p.add_argument("--out", required=True, metavar="NET.npz", help="network file to write (required)")
     p.add_argument("--structure", choices=("full", "diagonal", "scalar"), default="full",
                    help="gains allowed (default: full)")
@@ -46,8 +46,8 @@ def run(args):
     if args.samples < 1:
         raise InputError(f"--samples must be at least 1, found {args.samples}")
     problem = load_problem(args.problem)
-    lo, hi = parse_box(args.state_box, problem.n)
-    res = build_network(problem, tol=args.tol, box_lo=lo, box_hi=hi, structure=args.structure,
+    region = state_region(args, problem.n)
+    res = build_network(problem, tol=args.tol, region=region, structure=args.structure,
                         scaling=args.scaling, check_samples=args.samples, seed=args.seed,
                         soft=args.soft, progress=progress_printer())
     save_network(args.out, res.built, sign_key=args.sign)
@@ -60,6 +60,10 @@ def _certificate_fields(built):
     from ..verify import network_fields
 
     out = network_fields(built.net, built.gain, problem=built.problem)
+    if built.region is not None:
+        out["state_region"] = built.state_region.to_json()
+    if built.region_multipliers is not None:
+        out["region_multipliers"] = np.asarray(built.region_multipliers).tolist()
     if not built.certified:  # "measured": no convergence certificate to carry (verify NET.npz instead)
         return out
     out.update({"lyapunov": np.asarray(built.P).tolist(),

@@ -6,7 +6,8 @@ from ..errors import InputError
 from ..io import load_problem, read_table_file
 from ..verify import SCHEMA
 from . import Outcome
-from ._common import add_json, add_soft, soft_problem, gain_option, gain_value, progress_printer
+from ._common import (add_json, add_region, add_soft, gain_option, gain_value, progress_printer, soft_problem,
+                      state_region)
 
 __all__ = ["register", "run", "add_certificate_options"]
 
@@ -39,9 +40,8 @@ def register(sub):
     p.add_argument("target", metavar="PROBLEM|LURIE.toml")
     add_soft(p)
     add_certificate_options(p)
-    p.add_argument("--state-box", metavar="lo:hi,lo:hi,...",
-                   help="states sampled for the local certificates of state-constrained problems "
-                        "(default: the box of the state bounds)")
+    add_region(p, box_help="states sampled for the local certificates of state-constrained problems "
+                           "(default: the box of the state bounds)")
     p.add_argument("--time-budget", type=float, default=60.0, metavar="SECONDS",
                    help="stop the local certificates of state-constrained problems after this long and "
                         "report the coverage (default: 60)")
@@ -79,13 +79,11 @@ def run(args):
     from ..gainfile import GainFile
 
     states = None
-    if getattr(args, "state_box", None):
+    region = state_region(args, problem.n)
+    if region is not None:
         import numpy as np
 
-        from ._common import parse_box
-
-        lo, hi = parse_box(args.state_box, problem.n)
-        states = np.random.default_rng(0).uniform(lo, hi, size=(300, problem.n))
+        states = region.sample(np.random.default_rng(0), 300)
     gain = gain_option(args.gain)
     if not isinstance(gain, GainFile):
         gain = gain_value(gain)

@@ -32,6 +32,13 @@ def run(args):
 
         _need_onnx()  # before loading anything: a missing extra is a one-line error
     built = load_network(args.target)
+    if built.region is not None and built.region.kind != "box":
+        from ..errors import NotCertifiable
+
+        # the exported code tests membership in the box region_lo..region_hi only; over the bounding
+        # box of a polytope or an ellipsoid it would apply the a priori bound outside the region
+        raise NotCertifiable(f"{args.target}: the network is certified over {built.region.describe()}; the "
+                             "exported code can only test a box, so it is not exported (build over a box)")
     if args.format == "c":
         h, c = export_c(built, args.out)
         files = [str(h), str(c)]

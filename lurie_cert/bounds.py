@@ -102,7 +102,8 @@ class RegionMax:
     min_eigenvalue: float = float("nan")
 
     def to_json(self) -> dict:
-        return {"value": self.value, "method": self.method, "min_eigenvalue": self.min_eigenvalue,
+        e = self.min_eigenvalue
+        return {"value": self.value, "method": self.method, "min_eigenvalue": e if np.isfinite(e) else None,
                 "multipliers": int(np.asarray(self.multipliers).size)}
 
 

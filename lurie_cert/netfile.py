@@ -177,7 +177,7 @@ class BuiltNetwork:
     region_multipliers: np.ndarray | None = None
 
     @property
-    def state_region(self):
+    def state_region(self) -> object:
         """The region of the claim as a :class:`~lurie_cert.region.StateRegion`."""
         from .region import StateRegion
 

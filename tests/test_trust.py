@@ -194,7 +194,7 @@ def test_weights_cannot_be_forged_they_are_not_read(genuine, states, tmp_path):
         d["certificate_json"] = np.array(json.dumps({"rate": 1e-3, "error_bound": 1e-12}))
 
     forged = _forge(base, tmp_path, add_weights)
-    with pytest.raises(InputError, match="W_f: is not a field of format version 2"):
+    with pytest.raises(InputError, match="W_f: is not a field of format version 3"):
         load_network(forged)
     code, data, _, _ = cli(["verify", forged, "--json"])
     assert code == 1 and data["reason"].startswith("W_f:") and "certificate_json" in data["reason"]

@@ -443,6 +443,129 @@ def double_integrator():
         feasible set (one full-thrust step lifts x2 by 1).
         """))
 
+# --------------------------------------------------------------------------
+# 11. Wood & Berry's distillation column, with its dead times as delay chains
+# --------------------------------------------------------------------------
+
+WB_GAIN = [[12.8, -18.9], [6.6, -19.4]]     # mol% per lb/min
+WB_TAU = [[16.7, 21.0], [10.9, 14.4]]       # min
+WB_DELAY = [[1, 3], [7, 3]]                 # min (whole samples at Ts = 1 min)
+
+
+def wood_berry_model(Ts=1.0):
+    """Exact discretisation of the four FOPDT channels, each with its own input-delay chain.
+
+    Channel (i, j) from input j to output i: y_ij+ = a y_ij + K (1 - a) u_j(k - d), a = exp(-Ts/tau):
+    the zero-order hold of K/(tau s + 1) e^{-d s} when d is a whole number of samples.  The delayed
+    input is the last state of a chain of d shift registers fed by u_j.  States: the four channel
+    outputs y11, y12, y21, y22, then the chains of channels 11, 12, 21, 22 (1 + 3 + 7 + 3 states).
+    """
+    K, tau, d = np.array(WB_GAIN), np.array(WB_TAU), np.array(WB_DELAY)
+    channels = [(0, 0), (0, 1), (1, 0), (1, 1)]
+    n = 4 + int(d.sum())
+    A, B, C = np.zeros((n, n)), np.zeros((n, 2)), np.zeros((2, n))
+    start = 4
+    for k, (i, j) in enumerate(channels):
+        a = math.exp(-Ts / tau[i, j])
+        A[k, k] = a
+        B[start, j] = 1.0
+        for step in range(1, d[i, j]):
+            A[start + step, start + step - 1] = 1.0
+        A[k, start + d[i, j] - 1] = K[i, j] * (1.0 - a)
+        C[i, k] = 1.0
+        start += d[i, j]
+    return A, B, C
+
+
+def wood_berry():
+    A, B, C = wood_berry_model()
+    n = A.shape[0]
+    Q = C.T @ C                      # the two compositions, not the internal channel states
+    R = np.eye(2)
+    P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    P = 0.5 * (P + P.T)
+    write_problem(
+        "wood_berry", A=A, B=B, Q=Q, R=R, P=P, N=20, u_min=[-0.15] * 2, u_max=[0.15] * 2,
+        box_lo=[-1.0] * n, box_hi=[1.0] * n, kind="input-bounded",
+        source="Wood & Berry, Chem. Eng. Sci. 28:1707-1717, 1973 (binary methanol-water column, "
+               "2 x 2 FOPDT), dead times as delay chains",
+        header="""
+        Distillation column: R. K. Wood and M. W. Berry, "Terminal composition control of a binary
+        distillation column", Chemical Engineering Science 28(9):1707-1717, 1973. The pilot column
+        separates methanol and water; the transfer matrix identified there, in deviation variables,
+        is (time in minutes)
+          xD  =  12.8 e^-s / (16.7 s + 1) R  -  18.9 e^-3s / (21.0 s + 1) S
+          xB  =   6.6 e^-7s / (10.9 s + 1) R  -  19.4 e^-3s / (14.4 s + 1) S
+        with xD, xB the overhead and bottoms methanol compositions (mol%) and R, S the reflux and
+        steam flow rates (lb/min).
+
+        Sampling Ts = 1 min, zero-order hold: every dead time is a whole number of samples, so each
+        channel is exactly a first-order lag a = exp(-Ts/tau) with gain K (1 - a) fed by its input
+        delayed d samples. One delay chain per channel (d shift registers), as a transfer-matrix
+        realisation does: n = 4 lag states + (1 + 3 + 7 + 3) chain states = 18. State order: y11,
+        y12, y21, y22 (the channels' contributions, xD = y11 + y12, xB = y21 + y22, mol%), then the
+        chains of channels 11, 12, 21, 22 (past reflux or steam moves, lb/min, oldest last).
+
+        Weights: Q = C'C on the two compositions (C picks xD and xB), R = I (per (lb/min)^2),
+        terminal P the DARE solution (A is stable, so it exists), horizon N = 20 (20 min, about the
+        slowest time constant). Input bounds |R|, |S| <= 0.15 lb/min around the operating point
+        (about 8% of the nominal flows 1.95 and 1.71 lb/min given by Wood & Berry). 40 units.
+
+        State box [-1, 1]^18 (mol% for the lag states, lb/min for the chains): the chains then hold
+        past moves beyond the input bounds, a disturbance the MPC must counter and the bounds make
+        it saturate. Input bounds only, so every state is feasible.
+        """)
+
+
+# --------------------------------------------------------------------------
+# 12-13. Longer chains of oscillating masses (Wang & Boyd 2010 style)
+# --------------------------------------------------------------------------
+
+def mass_chain_model(n_masses, pairs):
+    """``n_masses`` unit masses, unit springs to each other and to the walls, tension actuators on ``pairs``."""
+    Kc = -2.0 * np.eye(n_masses) + np.eye(n_masses, k=1) + np.eye(n_masses, k=-1)
+    Ac = np.block([[np.zeros((n_masses, n_masses)), np.eye(n_masses)], [Kc, np.zeros((n_masses, n_masses))]])
+    T = np.zeros((n_masses, len(pairs)))
+    for j, (a, b) in enumerate(pairs):
+        T[a - 1, j], T[b - 1, j] = 1.0, -1.0
+    return Ac, np.vstack([np.zeros((n_masses, len(pairs))), T])
+
+
+def _chain_problem(stem, n_masses, N):
+    pairs = [(3 * j + 1, 3 * j + 2) for j in range((n_masses + 1) // 3)]
+    Ac, Bc = mass_chain_model(n_masses, pairs)
+    A, B = zoh(Ac, Bc, 0.5)
+    n, m = A.shape[0], B.shape[1]
+    freqs = f"2 sin(j pi/{2 * (n_masses + 1)}), j = 1..{n_masses}"
+    act = ", ".join(f"({a}, {b})" for a, b in pairs)
+    write_problem(
+        stem, A=A, B=B, Q=np.eye(n), R=np.eye(m), P=np.eye(n), N=N, u_min=[-0.5] * m, u_max=[0.5] * m,
+        box_lo=[-1.0] * n, box_hi=[1.0] * n, kind="input-bounded",
+        source=f"Wang & Boyd, IEEE TCST 2010, oscillating masses, scaled to {n_masses} masses",
+        header=(f"""
+        A chain of {n_masses} oscillating masses, built as in the oscillating-masses example of Y. Wang and
+        S. Boyd, "Fast model predictive control using online optimization", IEEE Trans. Control
+        Systems Technology 18(2):267-278, 2010 (fast_mpc masses_example.m), with more masses: unit
+        masses, unit springs between neighbours and to the walls at both ends, no damping. State
+        x = (p1..p{n_masses}, v1..v{n_masses}) (n = {n}), positions and velocities in consistent
+        units (the paper gives none). {m} tension actuators, as Wang & Boyd's act between pairs of
+        masses: actuator j pulls the first mass of its pair (+) and the second (-), on the pairs
+        {act}.
+          Ac = [0 I; K 0], K = tridiag(1, -2, 1) ({n_masses} x {n_masses}); undamped, frequencies
+          {freqs} rad/s.
+        """, f"""
+        Sampling Ts = 0.5 s, zero-order hold; input bounds |u| <= 0.5; weights Q = I, R = I, P = I
+        (Qf = Q, as in masses_example.m); horizon N = {N}, so {m * N} units. State box [-1, 1]^{n}, as
+        for the six masses (masses.toml). Input bounds only, so every state is feasible. Changed from
+        the source: more masses and actuators, no process noise in the MPC problem, the exact QP
+        instead of the barrier approximation.
+        """))
+
+
+def mass_chains():
+    _chain_problem("masses_15", 15, 20)
+    _chain_problem("masses_25", 25, 10)
+
 
 def main(out_dir=None):
     """Write every suite file into ``out_dir`` (default: this directory)."""
@@ -453,6 +576,8 @@ def main(out_dir=None):
     masses()
     quadcopter()
     double_integrator()
+    wood_berry()
+    mass_chains()
     return sorted(OUT_DIR.glob("*.toml"))
 
 

@@ -499,9 +499,13 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
 
     firsts = sorted({sched.first for sched in SCHEDULES})
 
-    def measure(info, base, caches, sched):
+    held = {}  # the one active-set cache alive: (candidate, first layer) -> cache (each can be 100s of MB)
+
+    def candidate(i, sched):
+        info, base, caches = bases[i]
         net, K = base.net, base.gain
-        if n_cache and sched.first not in caches:
+        if n_cache and (i, sched.first) not in held:
+            held.clear()
             # the guesses at the schedules' first layers, continuing one run as far as needed
             run = caches.setdefault("run", {"step": layer_map(net, Xc, gain=K), "j": 0,
                                             "V": np.zeros((Xc.shape[0], net.n_units)), "patterns": {}})
@@ -510,8 +514,13 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
                 run["j"] += 1
                 if run["j"] in firsts:
                     run["patterns"][run["j"]] = unit_pattern(run["V"], run["step"].lo, run["step"].hi)
-            caches[sched.first] = ActiveSetCache.from_samples(net, run["patterns"][sched.first], optimal)
-        cand = replace(base, polish=sched, cache=caches.get(sched.first))
+            held[(i, sched.first)] = ActiveSetCache.from_samples(net, run["patterns"][sched.first], optimal)
+        return replace(base, polish=sched, cache=held.get((i, sched.first)))
+
+    def measure(i, sched):
+        info, base, _ = bases[i]
+        net, K = base.net, base.gain
+        cand = candidate(i, sched)
         res = evaluate_batch(cand, X[measure_rows])  # the work on random states; the box's vertices
         err = np.abs(res.U - U_star[measure_rows]).max(axis=1)  # are checked once, for the choice
         row = {**info, "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps",
@@ -523,7 +532,7 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
                "uncertified": int(np.count_nonzero(~(res.bound <= tol))), "error_max": float(err.max())}
         rows.append(row)
         if row["unsound"] == 0 and row["uncertified"] == 0:
-            ok_rows.append((row, cand, res, err))
+            ok_rows.append((row, i, sched))
         return row["work"] if row["uncertified"] == 0 else np.inf
 
     n_vert = extreme.shape[0]
@@ -531,11 +540,13 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
     if measure_rows.size == 0:
         measure_rows = np.arange(X.shape[0])
     say(f"build: measuring the work of each candidate on {measure_rows.size} sampled states")
-    first = [measure(info, base, caches, SCHEDULES[0]) for info, base, caches in bases]
+    first = [measure(i, SCHEDULES[0]) for i in range(len(bases))]
+    for i in np.argsort(first)[3:]:
+        bases[int(i)][2].clear()
     for i in np.argsort(first)[:3]:
-        info, base, caches = bases[i]
         for sched in SCHEDULES[1:]:
-            measure(info, base, caches, sched)
+            measure(int(i), sched)
+        bases[int(i)][2].clear()  # the layer run of this candidate is no longer needed
     if not ok_rows:
         raise NotCertifiable("no candidate gain has a verified certificate that meets the tolerance "
                              "on every sampled state")
@@ -545,7 +556,8 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
     near = [r for r in ok_rows if r[0]["depth"] * r[0]["layer_cost"] <= 2.0 * worst]
     best = min(near, key=lambda r: (r[0]["work"], r[0]["depth"] * r[0]["layer_cost"]))
     least = min(r[0]["work"] for r in ok_rows)
-    row, built, res, err = best
+    row, i_best, sched_best = best
+    built = candidate(i_best, sched_best)  # the same cache as measured (deterministic from the samples)
     res = evaluate_batch(built, X)  # the chosen network on every sampled state and vertex
     err = np.abs(res.U - U_star).max(axis=1)
     fastest = min((r for r in rows if r.get("certified")), key=lambda r: r["rate"])

@@ -248,7 +248,7 @@ class StateRegion:
             return box_vertices(self.lo, self.hi)
         return None
 
-    def quadratic_constraints(self):
+    def quadratic_constraints(self) -> tuple:
         """``(c, r, Cs)``: the normalisation ``x = c + r * y`` and the constraints ``[y;1]' C [y;1] >= 0``
         other than the bounding box's ``1 - y_i^2 >= 0`` (which every region has)."""
         c, r = 0.5 * (self.hi + self.lo), 0.5 * (self.hi - self.lo)

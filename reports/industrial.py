@@ -138,9 +138,20 @@ def soundness(built, qp, X, U, bound, U_daqp, flags):
     slack = min(DAQP_SLACK, max(daqp_err, 1e-15) * 10)
     err = np.abs(U - U_daqp).max(axis=1)
     ok = flags == 1
+    # a state where the bound is below the error against DAQP is arbitrated by the exact solver
+    # (active set verified by its KKT conditions): either the network or DAQP is wrong there
+    flagged = np.flatnonzero(~ok | (err > bound))
+    unsound, daqp_wrong = 0, []
+    if flagged.size:
+        U_fx = np.asarray(solve_exact(qp, X[flagged]).u)[:, : qp.m]
+        e_net = np.abs(U[flagged] - U_fx).max(axis=1)
+        unsound = int(np.count_nonzero(e_net > bound[flagged]))
+        daqp_wrong = np.abs(U_daqp[flagged] - U_fx).max(axis=1)[e_net <= bound[flagged]].tolist()
     return {"states": int(X.shape[0]), "daqp_not_optimal": int(np.count_nonzero(~ok)),
             "daqp_error_vs_exact_subset": daqp_err, "slack": slack,
-            "unsound": int(np.count_nonzero(ok & (err > bound + slack))),
+            "above_bound_vs_daqp": int(np.count_nonzero(ok & (err > bound))),
+            "daqp_wrong_there": daqp_wrong,
+            "unsound": unsound,
             "unsound_strict": int(np.count_nonzero(ok & (err > bound))),
             "uncertified": int(np.count_nonzero(~(bound <= built.tol))),
             "error_max": float(err[ok].max()), "bound_max": float(bound.max()),
@@ -289,9 +300,9 @@ def render(data):
           "vertex maximum where 2^n is small is in [region_bounds.md](region_bounds.md)).", "",
           "## Evaluation on random states of the box, against DAQP (same states, same run)", "",
           "| plant | states | whole command per state (wall / CPU) | DAQP C solve (own timer, mean / median) | "
-          "ratio wall / DAQP | layers mean | polished | uncertified | unsound vs DAQP | max error | max bound | "
-          "DAQP error (subset vs exact) |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "ratio wall / DAQP | layers mean | polished | uncertified | bound below error vs DAQP | unsound | "
+          "max error vs DAQP | max bound | DAQP error (subset vs exact) |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in data["plants"]:
         if "evaluate" not in r:
             continue
@@ -299,11 +310,15 @@ def render(data):
         L.append(f"| {r['name']} | {e['states']} | {e['whole_us']:.2f} / {e['whole_cpu_us']:.2f} µs | "
                  f"{d['solve_us']:.2f} / {d['solve_us_median']:.2f} µs | {r['ratio_whole_to_daqp']:.2f} | "
                  f"{e['layers_mean']:.2f} | {100 * e['polished']:.1f}% | {e['uncertified']} | "
-                 f"{s['unsound']} (strict: {s['unsound_strict']}) | {s['error_max']:.3g} | {s['bound_max']:.3g} | "
+                 f"{s['above_bound_vs_daqp']} | {s['unsound']} | {s['error_max']:.3g} | {s['bound_max']:.3g} | "
                  f"{s['daqp_error_vs_exact_subset']:.2g} |")
-    L += ["", "*unsound vs DAQP*: states whose reported bound is below |u - u_daqp|_inf by more than DAQP's own "
-          "error (measured against lurie-cert's exact solver on the first 2000 states; *strict* counts any "
-          "excess at all). *whole command*: the `evaluate` process from start to exit (loading and re-checking "
+    wrong = [e for r in data["plants"] if "soundness" in r for e in r["soundness"]["daqp_wrong_there"]]
+    L += ["", "*bound below error vs DAQP*: states whose reported bound is below |u - u_daqp|_inf (DAQP "
+          "status optimal). Each is re-solved by lurie-cert's exact solver (active set verified by its KKT "
+          "conditions); *unsound*: states where the network's error against that solution exceeds its "
+          "bound. " + (f"At the {len(wrong)} flagged state(s) DAQP itself was off the exact solution by "
+                       f"{min(wrong):.2g} to {max(wrong):.2g} (its mean error on the first 2000 states is in the "
+                       "last column). " if wrong else "") + "*whole command*: the `evaluate` process from start to exit (loading and re-checking "
           "the network file, reading the states, writing U.npy), divided by the states.", ""]
     p = data.get("polytope")
     if p:
@@ -315,11 +330,11 @@ def render(data):
                                                    f"bound {b['region_bound']})." if b["exit"] == 0 else
                                                    f": {b.get('error', '')}."), ""]
         if "checks" in p:
-            L += ["| states | count | in the region | outside_region (evaluate) | unsound vs DAQP | max error | max bound |",
-                  "|---|---|---|---|---|---|---|"]
+            L += ["| states | count | in the region | outside_region (evaluate) | bound below error vs DAQP | "
+                  "unsound | max error | max bound |", "|---|---|---|---|---|---|---|---|"]
             for label, s in p["checks"].items():
-                L.append(f"| {label} | {s['states']} | {s['in_region']} | {s['outside_region']} | {s['unsound']} "
-                         f"(strict {s['unsound_strict']}) | {s['error_max']:.3g} | {s['bound_max']:.3g} |")
+                L.append(f"| {label} | {s['states']} | {s['in_region']} | {s['outside_region']} | "
+                         f"{s['above_bound_vs_daqp']} | {s['unsound']} | {s['error_max']:.3g} | {s['bound_max']:.3g} |")
             a = p["apriori_at_vertices"]
             L += ["", f"At the polytope's vertices, the full certified depth without early exit or polish gives "
                       f"error {a['error_max']:.3g} against DAQP, within the a priori bound {a['error_bound']:.3g}. "

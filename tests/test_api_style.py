@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-MODULES = ["_qp", "_util", "bounds", "build", "certify_network", "exact", "export", "fasteval", "gainfile", "io",
+MODULES = ["_qp", "_util", "bounds", "build", "region", "certify_network", "exact", "export", "fasteval", "gainfile", "io",
            "lurie", "mpc", "netfile", "network", "polish", "pwa", "simulate", "suite", "verify"]
 #: Optional *data* arguments, positional by design: (module, function, parameter).
 POSITIONAL_DEFAULTS = {("pwa", "PWALaw.predict", "X"), ("suite", "suite_paths", "directory")}

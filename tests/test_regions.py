@@ -240,3 +240,29 @@ def test_depth_over_a_polytope_is_at_most_over_its_bounding_box():
     assert exact.initial_distance <= poly.initial_distance * (1 + 1e-12)
     assert poly.initial_distance <= box.initial_distance * (1 + 1e-9)
     assert poly.depth <= box.depth
+
+
+def test_region_options_are_exclusive_and_one_is_required(tmp_path):
+    (tmp_path / "r.toml").write_text(POLY)
+    out = tmp_path / "net.npz"
+    code, data, _, _ = cli(["build", PAPER, "--tol", "1e-6", "--out", out, "--json"])
+    assert code == 2 and "state region is required" in data["reason"]
+    code, data, _, _ = cli(["build", PAPER, "--tol", "1e-6", "--state-box", "-1:1,-1:1", "--state-region",
+                            tmp_path / "r.toml", "--out", out, "--json"])
+    assert code == 2 and "not both" in data["reason"] and not out.exists()
+    code, data, _, _ = cli(["certify", PAPER, "--state-box", "-1:1,-1:1", "--state-region", tmp_path / "r.toml",
+                            "--json"])
+    assert code == 2 and "not both" in data["reason"]
+
+
+def test_ellipsoid_samples_lie_inside_and_fill_it():
+    rng = np.random.default_rng(4)
+    E = np.array([[2.0, 0.3, 0.0], [0.3, 1.0, 0.1], [0.0, 0.1, 0.5]])
+    reg = StateRegion.ellipsoid([1.0, -2.0, 0.5], E)
+    X = reg.sample(rng, 4000)
+    Y = X - reg.center
+    q = np.einsum("si,ij,sj->s", Y, E, Y)
+    assert np.all(q <= 1 + 1e-12) and q.max() > 0.99
+    # uniform in the ellipsoid: the volume fraction inside the half-size ellipsoid is 1/8 in 3-D
+    assert abs(np.mean(q <= 0.25) - 0.125) < 0.03
+    assert np.all(X >= reg.lo) and np.all(X <= reg.hi)

@@ -312,7 +312,7 @@ def box_vertices(lo, hi) -> np.ndarray:
     return np.where(bits.astype(bool), hi, lo)
 
 
-def region_from_mapping(data, n=None, *, where="state region") -> StateRegion:
+def region_from_mapping(data, *, n=None, where="state region") -> StateRegion:
     """A :class:`StateRegion` from a parsed TOML mapping with one ``[polytope]``, ``[ellipsoid]`` or ``[box]``."""
     if not isinstance(data, dict):
         raise InputError(f"{where}: expected a table")
@@ -351,10 +351,10 @@ def region_from_mapping(data, n=None, *, where="state region") -> StateRegion:
     return StateRegion.box(lo, t["hi"], where=sub)
 
 
-def load_region(path, n=None) -> StateRegion:
+def load_region(path, *, n=None) -> StateRegion:
     """Read a region TOML file (see the module docstring); ``n`` checks the dimension."""
     from .io import read_table_file
 
     if not str(path).lower().endswith(".toml"):
         raise InputError(f"{path}: a state region file must be TOML (.toml)")
-    return region_from_mapping(read_table_file(path), n, where=str(path))
+    return region_from_mapping(read_table_file(path), n=n, where=str(path))

@@ -512,7 +512,7 @@ def _verify_depth(doc, net, K, P, rate, order, checks, claim):
             raise _Refused("state_region", "must be an object with kind box, polytope or ellipsoid")
         keys = ("H", "h") if spec["kind"] == "polytope" else ("center", "E")
         try:
-            reg = region_from_mapping({spec["kind"]: {k: spec.get(k) for k in keys}}, net.n,
+            reg = region_from_mapping({spec["kind"]: {k: spec.get(k) for k in keys}}, n=net.n,
                                       where="state_region")
         except InputError as exc:
             raise _Refused("state_region", str(exc)) from None

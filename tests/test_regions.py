@@ -140,7 +140,7 @@ def test_bad_region_files_are_refused_with_one_line(tmp_path, text, needle):
     path = tmp_path / "region.toml"
     path.write_text(text)
     with pytest.raises(InputError, match=needle.replace("[", r"\[").replace("]", r"\]")):
-        load_region(path, 2)
+        load_region(path, n=2)
     code, data, out, err = cli(["build", PAPER, "--tol", "1e-6", "--state-region", path,
                                 "--out", tmp_path / "net.npz", "--json"])
     assert code == 2 and data["status"] == "bad_input" and needle in data["reason"]

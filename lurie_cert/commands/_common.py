@@ -143,7 +143,7 @@ def state_region(args, n):
     if box and path:
         raise InputError("give --state-box or --state-region, not both")
     if path:
-        return load_region(path, n)
+        return load_region(path, n=n)
     if box:
         return StateRegion.box(*parse_box(box, n))
     if getattr(args, "_region_required", False):

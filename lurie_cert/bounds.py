@@ -131,10 +131,11 @@ def _dual_matrix(F, Cs, lam, mu, t):
     return 0.5 * (M + M.T), size
 
 
-def _check_dual(F, Cs, point):
+def _check_dual(F, Cs, point, F_err=0.0):
     """The verified bound of a dual point ``(λ, μ, t)``: ``t + Σλ + (n+1) δ``, where ``δ`` shifts the
-    matrix's smallest eigenvalue above a margin that covers the rounding of its entries and of
-    ``eigvalsh`` (Higham 2002, §3.5 and the Weyl bound for symmetric perturbations)."""
+    matrix's smallest eigenvalue above a margin that covers the rounding of its entries, the error
+    ``F_err`` (a bound on ``||ΔF||_F``) of the computed ``F`` and the backward error of ``eigvalsh``
+    (Higham 2002, §3.5, and Weyl's bound for symmetric perturbations)."""
     n = F.shape[0] - 1
     q = len(Cs)
     point = np.asarray(point, float).reshape(-1)
@@ -144,7 +145,7 @@ def _check_dual(F, Cs, point):
     M, size = _dual_matrix(F, Cs, lam, mu, t)
     e = float(np.linalg.eigvalsh(M)[0])
     eps = np.finfo(float).eps
-    margin = 8.0 * (n + q + 2) * eps * float(np.linalg.norm(size)) + 1e-300
+    margin = 8.0 * (n + q + 2) * eps * float(np.linalg.norm(size)) + float(F_err) + 1e-300
     delta = max(0.0, margin - e)
     # M + δ I is M with δ added to every λ_i and to t: the bound grows by (n + 1) δ
     value = (t + float(lam.sum()) + (n + 1) * delta) * (1 + 4 * (n + 2) * eps)
@@ -229,13 +230,22 @@ def affine_norm_max(A, b, region, *, multipliers=None, vertex_states=VERTEX_STAT
     F[n, n] = d @ d
     s = max(float(np.abs(F).max()), 1e-300)
     Fs = F / s
+    # the products in F round with error at most (p + 2) eps times those of the absolute values
+    Fa = np.zeros_like(F)
+    aAt, ad = np.abs(At), np.abs(d)
+    Fa[:n, :n] = aAt.T @ aAt
+    Fa[:n, n] = Fa[n, :n] = aAt.T @ ad
+    Fa[n, n] = ad @ ad
+    F_err = (A.shape[0] + 2) * np.finfo(float).eps * float(np.linalg.norm(Fa)) / s
     point = None if multipliers is None or np.size(multipliers) == 0 else np.asarray(multipliers, float)
     if point is None:
         point = _solve_dual(Fs, Cs)
     if point is None:
         return RegionMax(interval, "interval", np.zeros(0))
-    val, e = _check_dual(Fs, Cs, point)
-    val = float(np.sqrt(max(val, 0.0) * s)) * (1 + 1e-15)
+    val, e = _check_dual(Fs, Cs, point, F_err)
+    # a relative hair for the rounding of A itself (P^1/2 by eigh, the products), as small as the
+    # vertex maximum neglects
+    val = float(np.sqrt(max(val, 0.0) * s)) * (1 + 1e-12)
     if not np.isfinite(val):
         return RegionMax(interval, "interval", np.zeros(0))
     return RegionMax(val, "lagrangian", np.asarray(point, float), float(e))

@@ -122,6 +122,35 @@ def daqp_cold(qp, X):
     return U, st, flags, iters
 
 
+_PROFILE = r"""
+import json, sys, time
+import numpy as np
+t0 = time.process_time()
+from lurie_cert.netfile import load_network
+from lurie_cert.fasteval import evaluate_batch
+t1 = time.process_time()
+b = load_network(sys.argv[1])
+t2 = time.process_time()
+X = np.load(sys.argv[2])
+evaluate_batch(b, X[:10], threads=1)
+t3 = time.process_time()
+r = evaluate_batch(b, X, threads=1)
+t4 = time.process_time()
+print(json.dumps({"import_s": t1 - t0, "load_network_s": t2 - t1, "first_batch_s": t3 - t2,
+                  "kernel_us": (t4 - t3) / X.shape[0] * 1e6, "solves_mean": float(r.solves.mean()),
+                  "cached_sets": 0 if b.cache is None else int(b.cache.n_sets)}))
+"""
+
+
+def kernel_profile(net, X):
+    """Where the whole command's CPU time goes: imports, loading (re-derivation, cache laws), the first
+    batch (law certificates attached), and the kernel per state (CPU time, in a child process)."""
+    X_path = Path(net).with_name("profile_X.npy")
+    np.save(X_path, X)
+    code, out, err, *_ = run_child([sys.executable, "-c", _PROFILE, str(net), str(X_path)])
+    return json.loads(out) if code == 0 else {"error": (err.strip().splitlines() or [""])[-1][:200]}
+
+
 def evaluate_cmd(net, X_path, U_path, report=None):
     cmd = lurie_cmd() + ["evaluate", str(net), "--states", str(X_path), "--output", str(U_path),
                          "--threads", "1", "--json"]
@@ -202,10 +231,15 @@ def bench_plant(name, states, work, log):
     row["evaluate"] = {"states": states, "whole_us": wall / states * 1e6, "whole_cpu_us": cpu / states * 1e6,
                        "layers_mean": ev.get("layers_mean"), "polished": ev.get("polished"),
                        "uncertified": ev.get("uncertified"), "outside_region": ev.get("outside_region")}
-    row["daqp"] = {"solve_us": float(st.mean() * 1e6), "solve_us_median": float(np.median(st) * 1e6),
+    med = np.median(st)
+    quiet = st <= max(10 * med, med + 50e-6)  # a solve far above the median waited for a core (loaded machine)
+    row["daqp"] = {"solve_us": float(st.mean() * 1e6), "solve_us_median": float(med * 1e6),
+                   "solve_us_quiet": float(st[quiet].mean() * 1e6), "preempted": float(1 - quiet.mean()),
                    "iterations_mean": float(iters.mean()), "not_optimal": int(np.count_nonzero(flags != 1))}
     row["ratio_whole_to_daqp"] = row["evaluate"]["whole_us"] / row["daqp"]["solve_us"]
     row["ratio_cpu_to_daqp"] = row["evaluate"]["whole_cpu_us"] / row["daqp"]["solve_us"]
+    row["ratio_cpu_to_daqp_quiet"] = row["evaluate"]["whole_cpu_us"] / row["daqp"]["solve_us_quiet"]
+    row["kernel"] = kernel_profile(net, X)
     row["soundness"] = soundness(built, qp, X, U, bound, U_d, flags)
     return row
 
@@ -299,8 +333,8 @@ def render(data):
           "verified dual of the Shor relaxation (`lurie_cert.bounds.affine_norm_max`; its looseness against the "
           "vertex maximum where 2^n is small is in [region_bounds.md](region_bounds.md)).", "",
           "## Evaluation on random states of the box, against DAQP (same states, same run)", "",
-          "| plant | states | whole command per state (wall / CPU) | DAQP C solve (own timer, mean / median) | "
-          "ratio wall / DAQP | layers mean | polished | uncertified | bound below error vs DAQP | unsound | "
+          "| plant | states | whole command per state (wall / CPU) | DAQP C solve (own timer, mean / quiet mean / "
+          "median) | CPU / DAQP quiet | layers mean | polished | uncertified | bound below error vs DAQP | unsound | "
           "max error vs DAQP | max bound | DAQP error (subset vs exact) |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in data["plants"]:
@@ -308,7 +342,8 @@ def render(data):
             continue
         e, d, s = r["evaluate"], r["daqp"], r["soundness"]
         L.append(f"| {r['name']} | {e['states']} | {e['whole_us']:.2f} / {e['whole_cpu_us']:.2f} µs | "
-                 f"{d['solve_us']:.2f} / {d['solve_us_median']:.2f} µs | {r['ratio_whole_to_daqp']:.2f} | "
+                 f"{d['solve_us']:.2f} / {d['solve_us_quiet']:.2f} / {d['solve_us_median']:.2f} µs | "
+                 f"{r['ratio_cpu_to_daqp_quiet']:.2f} | "
                  f"{e['layers_mean']:.2f} | {100 * e['polished']:.1f}% | {e['uncertified']} | "
                  f"{s['above_bound_vs_daqp']} | {s['unsound']} | {s['error_max']:.3g} | {s['bound_max']:.3g} | "
                  f"{s['daqp_error_vs_exact_subset']:.2g} |")
@@ -319,7 +354,19 @@ def render(data):
           "bound. " + (f"At the {len(wrong)} flagged state(s) DAQP itself was off the exact solution by "
                        f"{min(wrong):.2g} to {max(wrong):.2g} (its mean error on the first 2000 states is in the "
                        "last column). " if wrong else "") + "*whole command*: the `evaluate` process from start to exit (loading and re-checking "
-          "the network file, reading the states, writing U.npy), divided by the states.", ""]
+          "the network file, reading the states, writing U.npy), divided by the states; on a loaded machine "
+          "its CPU time is the figure to compare with DAQP's C timer, whose *quiet mean* leaves out the solves "
+          "above max(10 x median, median + 50 µs), which waited for a core.", "",
+          "Where the whole command's CPU time goes (a child process, CPU time):", "",
+          "| plant | imports | load_network (re-derivation, cached laws) | first batch (law certificates) | "
+          "kernel per state | solves per state | cached sets |", "|---|---|---|---|---|---|---|"]
+    for r in data["plants"]:
+        k = r.get("kernel")
+        if not k or "error" in k:
+            continue
+        L.append(f"| {r['name']} | {k['import_s']:.2f} s | {k['load_network_s']:.2f} s | {k['first_batch_s']:.2f} s | "
+                 f"{k['kernel_us']:.2f} µs | {k['solves_mean']:.2f} | {k['cached_sets']} |")
+    L += [""]
     p = data.get("polytope")
     if p:
         b = p["build"]

@@ -288,9 +288,9 @@ def bench_polytope(work, states, log):
     rng = np.random.default_rng(SEED + 1)
     V = reg.extreme_points(rng, 256)
     inside = reg.sample(rng, states)
-    corners = np.where(rng.random((1000, n)) < 0.5, 1.0, -1.0)  # box corners: outside the polytope
+    corners = np.where(rng.random((1000, n)) < 0.5, 1.0, -1.0)  # box corners: most outside the polytope
     out_rows = {}
-    for label, X in (("vertices", V), ("inside", inside), ("box corners (outside)", corners)):
+    for label, X in (("vertices", V), ("inside", inside), ("box corners", corners)):
         X_path, U_path, R_path = work / "p_X.npy", work / "p_U.npy", work / "p_R.json"
         np.save(X_path, X)
         code, out, err, wall, cpu, _ = evaluate_cmd(net, X_path, U_path, report=R_path)

@@ -389,6 +389,9 @@ def main(argv=None):
     ap.add_argument("--no-vertices", action="store_true", help="skip the vertex LPs")
     ap.add_argument("--no-write", action="store_true", help="print, do not write README.md")
     ap.add_argument("--only", nargs="*", help="file stems to check")
+    ap.add_argument("--merge", action="store_true",
+                    help="with --only: keep the other files' results from check_suite.json and rewrite README.md "
+                         "(each file's states are seeded by its name, so this equals a full run)")
     args = ap.parse_args(argv)
     results = []
     for path in suite_paths(HERE):
@@ -400,6 +403,13 @@ def main(argv=None):
         print(json.dumps({k: v for k, v in r.items() if k not in ("source", "box_lo", "box_hi")}), flush=True)
     claims = extra_claims(np.random.default_rng(args.seed + 1))  # independent of --only
     print(json.dumps(claims))
+    if args.merge and args.only and not args.no_vertices:
+        old = json.loads((HERE / "check_suite.json").read_text())["results"]
+        fresh = {r["file"] for r in results}
+        stems = {p.name for p in suite_paths(HERE)}
+        results = sorted([r for r in old if r["file"] not in fresh and r["file"] in stems] + results,
+                         key=lambda r: r["file"])
+        args.only = None
     if not args.no_write and not args.only and not args.no_vertices:
         (HERE / "README.md").write_text(readme(results, claims, args))
         (HERE / "check_suite.json").write_text(json.dumps({"results": results, "claims": claims}, indent=1) + "\n")

@@ -155,12 +155,12 @@ class BuildResult:
     def summary(self) -> str:
         b, c, k = self.built, self.chosen, self.check
         if not b.certified:
-            box = ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(b.region_lo, b.region_hi))
+            box = b.state_region.describe()
             return "\n".join([
                 f"NETWORK WITHOUT A CONVERGENCE CERTIFICATE (measured): {b.net.n_units} units, K = 0, "
                 f"{b.net.scaling} scaling",
                 f"  {self.reason}",
-                f"  on {k['states']} sampled states of the box {box} (measured): "
+                f"  on {k['states']} sampled states of {box} (measured): "
                 f"{100 * (1 - k['uncertified_share']):.2f}% certified within tol {b.tol:g} by the cap of "
                 f"{b.depth} layers, {100 * k['polished']:.1f}% polished exactly, {k['layers_mean']:.2f} "
                 f"layers on average; every reported bound held against the exact MPC",

@@ -145,6 +145,9 @@ class BuildResult:
             "scaling": b.net.scaling, "scale": np.asarray(b.net.scale).tolist(),
             "formulation": b.net.formulation, "units": int(b.net.n_units),
             "state_box": [np.asarray(b.region_lo).tolist(), np.asarray(b.region_hi).tolist()],
+            "state_region": b.state_region.to_json(),
+            "region_multipliers": (None if b.region_multipliers is None
+                                   else np.asarray(b.region_multipliers).tolist()),
             "polish": b.polish.to_json(), "chosen": self.chosen, "candidates": list(self.candidates),
             "check": self.check, **self.extra,
         }
@@ -152,22 +155,22 @@ class BuildResult:
     def summary(self) -> str:
         b, c, k = self.built, self.chosen, self.check
         if not b.certified:
-            box = ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(b.region_lo, b.region_hi))
+            box = b.state_region.describe()
             part = ""
             if "feasible_fraction" in self.extra:
-                part = (f" (its feasible part: {100 * self.extra['feasible_fraction']:.1f}% of the box, "
+                part = (f" (its feasible part: {100 * self.extra['feasible_fraction']:.1f}% of it, "
                         f"{self.extra['feasible_fraction_scope']})")
             return "\n".join([
                 f"NETWORK WITHOUT A CONVERGENCE CERTIFICATE (measured): {b.net.n_units} units, K = 0, "
                 f"{b.net.scaling} scaling",
                 f"  {self.reason}",
-                f"  on {k['states']} sampled states of the box {box}{part} (measured): "
+                f"  on {k['states']} sampled states of {box}{part} (measured): "
                 f"{100 * (1 - k['uncertified_share']):.2f}% certified within tol {b.tol:g} by the cap of "
                 f"{b.depth} layers, {100 * k['polished']:.1f}% polished exactly, {k['layers_mean']:.2f} "
                 f"layers on average; every reported bound held against the exact MPC",
                 "  evaluate counts the uncertified states (exit 1) or solves them exactly with "
                 "--fallback exact"])
-        box = ", ".join(f"[{lo:g}, {hi:g}]" for lo, hi in zip(b.region_lo, b.region_hi))
+        box = b.state_region.describe()
         lines = [f"CERTIFIED network: {b.net.n_units} units ({b.net.formulation}, {b.net.scaling} "
                  f"scaling), gain {c['gain']}",
                  f"  certificate: circle rate {b.rate:.6g} (vertex lower bound {c['lower_bound']:.6g}); "
@@ -259,6 +262,32 @@ def _work(net, K, schedule_result, problem_sizes):
 
 
 _MEASURE_CAP = 4096  # layers run on the samples to measure a network without a certificate
+#: Extreme points of the region among the checked states: every vertex of a box of at most
+#: 12 states, else this many random vertices (LP vertices of a polytope, boundary points of an ellipsoid).
+_EXTREME_POINTS = 1024
+
+
+def _region_iv(region, box_lo, box_hi, n):
+    """The region of a build as a :class:`~lurie_cert.region.StateRegion` of ``n`` states."""
+    from .region import StateRegion
+
+    if region is not None:
+        if box_lo is not None or box_hi is not None:
+            raise InputError("give either a state box (box_lo, box_hi) or a region, not both")
+        if not isinstance(region, StateRegion):
+            raise InputError(f"region must be a StateRegion, found {type(region).__name__}")
+        if region.n != n:
+            raise InputError(f"the state region has {region.n} states, the problem {n}")
+        return region
+    if box_lo is None or box_hi is None:
+        raise InputError("a build needs a state region: box_lo and box_hi, or region")
+    box_lo = np.asarray(box_lo, float).reshape(-1)
+    box_hi = np.asarray(box_hi, float).reshape(-1)
+    if box_lo.shape != (n,) or box_hi.shape != (n,):
+        raise InputError(f"the state box needs {n} intervals, found {box_lo.size}")
+    if not (np.all(np.isfinite(box_lo)) and np.all(np.isfinite(box_hi))) or np.any(box_lo > box_hi):
+        raise InputError("the state box must be finite with lo <= hi")
+    return StateRegion.box(box_lo, box_hi)
 
 
 class _Reference:
@@ -413,8 +442,8 @@ def soft_violation_bound(problem, weight, box_lo, box_hi) -> tuple[float, dict]:
         "how": "weight ||s*||^2 <= f_hard*(x) - f_unc*(x), maximised over the box at its vertices"}
 
 
-def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling="auto",
-                  structure="full", check_samples=2000, cache_samples=None, seed=0,
+def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formulation="merged",
+                  scaling="auto", structure="full", check_samples=2000, cache_samples=None, seed=0,
                   soft=None, feasible_part=False, progress=None) -> BuildResult:
     """Build a network with a certified depth and the cheapest measured work; raise if it cannot.
 
@@ -424,15 +453,22 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     tol : float
         Bound on the first-move error ``|u_J - u*|_inf`` over the box.
     box_lo, box_hi : (n,) arrays
-        The state box over which the depth bound is certified.
+        The state box over which the depth bound is certified (or ``region``).
+    region : StateRegion, optional
+        A box, polytope or ellipsoid of states instead of ``box_lo, box_hi``
+        (:mod:`lurie_cert.region`).  The depth's region bound is exact at the
+        vertices of a box of at most 12 states, and otherwise the verified
+        Lagrangian bound of :func:`lurie_cert.bounds.affine_norm_max`.
     formulation : {"merged", "paper"}
     scaling : {"auto", "jacobi", "none"}
         ``"auto"`` tries Jacobi and both minimum-condition scalings.
     structure : {"full", "diagonal", "scalar"}
         The gains allowed.
     check_samples : int
-        Random states of the box (besides its vertices) for the measured
-        work and the check against the exact MPC.
+        Random states of the region (besides extreme points: all vertices of
+        a box of at most 12 states, else random vertices, LP vertices of a
+        polytope or boundary points of an ellipsoid) for the measured work
+        and the check against the exact MPC.
     soft : float, optional
         Make the state (and other general) bounds soft, penalised by
         ``soft * s²`` (``lurie_cert.mpc.soften``): the network is then
@@ -465,10 +501,11 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
 
     _check_options(formulation, scaling, structure)
     say = progress or (lambda s: None)
-    box_lo = np.asarray(box_lo, float).reshape(-1)
-    box_hi = np.asarray(box_hi, float).reshape(-1)
     if not (np.isfinite(tol) and tol > 0):
         raise InputError(f"the tolerance must be positive and finite, found {tol}")
+    probe = implicit_network(problem, formulation=formulation, scaling="none")
+    region = _region_iv(region, box_lo, box_hi, probe.n)
+    box_lo, box_hi = region.lo, region.hi
     soft_info = None
     if soft is not None:
         from .mpc import soften
@@ -480,38 +517,36 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
         say(f"build: {n_soft} bounds made soft (weight {soft:g}); bounding their violation over the box")
         bound, detail = soft_violation_bound(hard, soft, box_lo, box_hi)
         soft_info = {"weight": float(soft), "softened_bounds": int(n_soft), "violation_bound": bound, **detail}
-    probe = implicit_network(problem, formulation=formulation, scaling="none")
-    if box_lo.shape != (probe.n,) or box_hi.shape != (probe.n,):
-        raise InputError(f"the state box needs {probe.n} intervals, found {box_lo.size}")
-    if not (np.all(np.isfinite(box_lo)) and np.all(np.isfinite(box_hi))) or np.any(box_lo > box_hi):
-        raise InputError("the state box must be finite with lo <= hi")
+        probe = implicit_network(problem, formulation=formulation, scaling="none")
     obs = obstruction(probe)
     from .mpc import MPCProblem, as_qp
 
     qp = as_qp(problem)
     mpc = problem if isinstance(problem, MPCProblem) else None
     rng = np.random.default_rng(seed)
-    X = np.vstack([box_vertices(box_lo, box_hi), rng.uniform(box_lo, box_hi, size=(int(check_samples), box_lo.size))])
+    extreme = region.extreme_points(rng, _EXTREME_POINTS)
+    X = np.vstack([extreme, region.sample(rng, int(check_samples))])
     n_cache = 5 * int(check_samples) if cache_samples is None else int(cache_samples)
-    Xc = rng.uniform(box_lo, box_hi, size=(n_cache, box_lo.size))
+    Xc = region.sample(rng, n_cache)
+    n_cache = Xc.shape[0]
     say(f"build: exact MPC at {X.shape[0] + n_cache} sampled states")
     sol = solve_exact(qp, X)
     feasible_info = None
     kept_vertices = None
     if feasible_part:
         feas = np.asarray(sol.feasible)
-        n_vert = X.shape[0] - int(check_samples)
+        n_vert = extreme.shape[0]
         frac = float(feas[n_vert:].mean()) if check_samples else float(feas.mean())
         if not feas.any():
-            raise NotCertifiable("no sampled state of the box is feasible: the MPC has no input sequence "
+            raise NotCertifiable("no sampled state of the region is feasible: the MPC has no input sequence "
                                  "that meets its constraints anywhere in it ('lurie-cert feasible-set' "
                                  "computes the feasible states' region)")
         say(f"build: {int(feas.sum())} of {feas.size} sampled states are feasible; building over them")
         kept_vertices = int(feas[:n_vert].sum())
         X, sol = X[feas], solve_exact(qp, X[feas])
         feasible_info = {"feasible_fraction": frac,
-                         "feasible_fraction_scope": f"measured on {int(check_samples)} random states of the box",
-                         "claims": "about the feasible states of the box only; infeasible states are "
+                         "feasible_fraction_scope": f"measured on {int(check_samples)} random states of the region",
+                         "claims": "about the feasible states of the region only; infeasible states are "
                                    "reported as infeasible at run time, never with a bound"}
         if n_cache:
             Vc, _, csol = fixed_point(probe, Xc, raise_infeasible=False)
@@ -519,8 +554,9 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     elif not np.all(sol.feasible):
         bad = np.flatnonzero(~np.asarray(sol.feasible))
         raise InfeasibleStateError(
-            f"{bad.size} of {X.shape[0]} sampled states of the box are infeasible (the MPC has no input "
-            f"sequence that meets its constraints there), first: state {bad[0]} (0-based) x = {format_state(X[bad[0]])}; use "
+            f"{bad.size} of {X.shape[0]} sampled states of the region are infeasible (the MPC has no input "
+            f"sequence that meets its constraints there), first: state {bad[0]} (0-based) x = "
+            f"{format_state(X[bad[0]])}; use "
             f"--feasible-part to build over the feasible part of the box, or 'lurie-cert feasible-set' to "
             f"find a region of feasible states", states=bad)
     U_star = _Reference(qp, X, sol.u)
@@ -528,10 +564,11 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
         Vc = fixed_point(probe, Xc)[0] if n_cache else None
     optimal = unit_pattern(Vc, *probe.thresholds(Xc)) if n_cache and Xc.shape[0] else None
     n_cache = Xc.shape[0]
-    vertices = box_vertices(box_lo, box_hi)
     if obs is not None:
-        out = _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say)
-        return _with_feasible_part(out, feasible_info)
+        res = _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say)
+        if region.kind != "box":
+            res = replace(res, built=replace(res.built, region=region))
+        return _with_feasible_part(res, feasible_info)
     rows, ok_rows, bases = [], [], []
     for label, net in _candidates(qp, formulation, scaling, structure):
         D = np.asarray(net.D)
@@ -542,19 +579,25 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
                 rows.append({"scaling": label, "gain": gname, "certified": False})
                 continue
             rate, lb, P, T = cert
-            bound = apriori_depth(net, K, P, rate, vertices, tol)
+            bound = apriori_depth(net, K, P, rate, region, tol)
+            rb = bound.region_bound
             base = BuiltNetwork(net=net, gain=K, depth=bound.depth, tol=float(tol), region_lo=box_lo,
                                 region_hi=box_hi, rate=rate, error_bound=bound.error_bound, P=P, T=T,
-                                problem=mpc)
+                                problem=mpc, region=None if region.kind == "box" else region,
+                                region_multipliers=rb.multipliers if rb.multipliers.size else None)
             bases.append(({"scaling": label, "gain": gname, "certified": True, "rate": rate,
-                           "lower_bound": lb, "depth": int(bound.depth),
+                           "lower_bound": lb, "depth": int(bound.depth), "region_bound": rb.method,
                            "layer_cost": _layer_cost(net.n_units, K)}, base, {}))
 
     firsts = sorted({sched.first for sched in SCHEDULES})
 
-    def measure(info, base, caches, sched):
+    held = {}  # the one active-set cache alive: (candidate, first layer) -> cache (each can be 100s of MB)
+
+    def candidate(i, sched):
+        info, base, caches = bases[i]
         net, K = base.net, base.gain
-        if n_cache and sched.first not in caches:
+        if n_cache and (i, sched.first) not in held:
+            held.clear()
             # the guesses at the schedules' first layers, continuing one run as far as needed
             run = caches.setdefault("run", {"step": layer_map(net, Xc, gain=K), "j": 0,
                                             "V": np.zeros((Xc.shape[0], net.n_units)), "patterns": {}})
@@ -563,8 +606,13 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
                 run["j"] += 1
                 if run["j"] in firsts:
                     run["patterns"][run["j"]] = unit_pattern(run["V"], run["step"].lo, run["step"].hi)
-            caches[sched.first] = ActiveSetCache.from_samples(net, run["patterns"][sched.first], optimal)
-        cand = replace(base, polish=sched, cache=caches.get(sched.first))
+            held[(i, sched.first)] = ActiveSetCache.from_samples(net, run["patterns"][sched.first], optimal)
+        return replace(base, polish=sched, cache=held.get((i, sched.first)))
+
+    def measure(i, sched):
+        info, base, _ = bases[i]
+        net, K = base.net, base.gain
+        cand = candidate(i, sched)
         res = evaluate_batch(cand, X[measure_rows])  # the work on random states; the box's vertices
         err = U_star.error(res.U, res.bound, measure_rows)  # are checked once, for the choice
         row = {**info, "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps",
@@ -576,19 +624,21 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
                "uncertified": int(np.count_nonzero(~(res.bound <= tol))), "error_max": float(err.max())}
         rows.append(row)
         if row["unsound"] == 0 and row["uncertified"] == 0:
-            ok_rows.append((row, cand, res, err))
+            ok_rows.append((row, i, sched))
         return row["work"] if row["uncertified"] == 0 else np.inf
 
-    n_vert = vertices.shape[0] if kept_vertices is None else kept_vertices
+    n_vert = extreme.shape[0] if kept_vertices is None else kept_vertices
     measure_rows = np.arange(n_vert, min(X.shape[0], n_vert + min(int(check_samples), 1000)))
     if measure_rows.size == 0:
         measure_rows = np.arange(X.shape[0])
     say(f"build: measuring the work of each candidate on {measure_rows.size} sampled states")
-    first = [measure(info, base, caches, SCHEDULES[0]) for info, base, caches in bases]
+    first = [measure(i, SCHEDULES[0]) for i in range(len(bases))]
+    for i in np.argsort(first)[3:]:
+        bases[int(i)][2].clear()
     for i in np.argsort(first)[:3]:
-        info, base, caches = bases[i]
         for sched in SCHEDULES[1:]:
-            measure(info, base, caches, sched)
+            measure(int(i), sched)
+        bases[int(i)][2].clear()  # the layer run of this candidate is no longer needed
     if not ok_rows:
         raise NotCertifiable("no candidate gain has a verified certificate that meets the tolerance "
                              "on every sampled state")
@@ -598,7 +648,8 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     near = [r for r in ok_rows if r[0]["depth"] * r[0]["layer_cost"] <= 2.0 * worst]
     best = min(near, key=lambda r: (r[0]["work"], r[0]["depth"] * r[0]["layer_cost"]))
     least = min(r[0]["work"] for r in ok_rows)
-    row, built, res, err = best
+    row, i_best, sched_best = best
+    built = candidate(i_best, sched_best)  # the same cache as measured (deterministic from the samples)
     res = evaluate_batch(built, X)  # the chosen network on every sampled state and vertex
     err = U_star.error(res.U, res.bound)
     fastest = min((r for r in rows if r.get("certified")), key=lambda r: r["rate"])

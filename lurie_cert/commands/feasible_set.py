@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import numpy as np
-
 from ..errors import InputError
 from ..io import atomic_write, load_problem
 from . import Outcome

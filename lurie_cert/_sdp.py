@@ -41,6 +41,9 @@ ACCEPTED_STATUSES = ("optimal",)
 #: Above this many channels ``solver="auto"`` uses SCS (Clarabel factorises
 #: one dense block of the PSD cone's svec, about O(n^6); docs/design-notes.md §6).
 CLARABEL_MAX_CHANNELS = 16
+#: The same limit on the size of the PSD cone itself, for LMIs of another shape (the closed
+#: loop's): the circle LMI of 16 channels has 3 x 16 rows in its Schur form.
+CLARABEL_MAX_CONE_ROWS = 3 * CLARABEL_MAX_CHANNELS
 SCS_OPTIONS = {"eps_abs": 1e-5, "eps_rel": 1e-5, "max_iters": 1500}
 #: SCS: strictness asked in the feasibility form (Schur >= eps I, P >= I).
 SCS_STRICTNESS = 1e-4
@@ -65,14 +68,16 @@ def accepted(status: str | None) -> bool:
     return status in ACCEPTED_STATUSES
 
 
-def pick_solver(solver: str, n_channels: int) -> str:
-    """The SDP solver of ``solver="auto"`` for ``n_channels``: Clarabel up to 16, SCS beyond."""
+def pick_solver(solver: str, n_channels: int | None = None, *, cone_rows: int | None = None) -> str:
+    """The SDP solver of ``solver="auto"``: Clarabel up to 16 channels (or, given ``cone_rows``,
+    up to :data:`CLARABEL_MAX_CONE_ROWS` rows of the PSD cone), SCS beyond."""
     if solver == "auto":
-        return "clarabel" if n_channels <= CLARABEL_MAX_CHANNELS else "scs"
+        small = cone_rows <= CLARABEL_MAX_CONE_ROWS if cone_rows is not None else n_channels <= CLARABEL_MAX_CHANNELS
+        return "clarabel" if small else "scs"
     return solver
 
 
-def _solve_once(problem, solver):
+def _solve_once(problem, solver, options=None):
     import cvxpy as cp
 
     try:
@@ -80,9 +85,9 @@ def _solve_once(problem, solver):
             # an inaccurate solution is refused by the policy; the warning is noise
             warnings.simplefilter("ignore")
             if solver == "clarabel":
-                problem.solve(solver=cp.CLARABEL)
+                problem.solve(solver=cp.CLARABEL, **(options or {}))
             else:
-                problem.solve(solver=cp.SCS, warm_start=True, **SCS_OPTIONS)
+                problem.solve(solver=cp.SCS, warm_start=True, **(SCS_OPTIONS if options is None else options))
         return str(problem.status)
     except cp.error.SolverError as exc:
         return f"solver_error: {str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__}"
@@ -94,7 +99,7 @@ def _solve_once(problem, solver):
         return f"solver_error: {type(exc).__name__}"
 
 
-def run(problem, solver: str, *, fallback: str | None = None) -> SolveRun:
+def run(problem, solver: str, *, fallback: str | None = None, options: dict | None = None) -> SolveRun:
     """Solve the CVXPY ``problem`` with ``solver`` (``"clarabel"`` or ``"scs"``).
 
     Parameters
@@ -105,6 +110,9 @@ def run(problem, solver: str, *, fallback: str | None = None) -> SolveRun:
         Tried only when ``solver`` raises (a ``solver_error`` status), never
         after a status the solver returned (an infeasible or inaccurate answer
         is an answer).
+    options : dict, optional
+        Solver settings for ``solver`` (default: Clarabel's own, and
+        :data:`SCS_OPTIONS` for SCS); the fallback runs with its defaults.
 
     Returns
     -------
@@ -115,7 +123,7 @@ def run(problem, solver: str, *, fallback: str | None = None) -> SolveRun:
     if fallback is not None:
         check_choice(fallback, SOLVERS, "fallback")
     t0 = time.perf_counter()
-    status = _solve_once(problem, solver)
+    status = _solve_once(problem, solver, options)
     if fallback is not None and fallback != solver and status.startswith("solver_error"):
         solver, status = fallback, _solve_once(problem, fallback)
     return SolveRun(status, time.perf_counter() - t0, solver)
@@ -147,6 +155,33 @@ def slack_positive(t) -> bool:
     return t is None or (t.value is not None and t.value > 0)
 
 
+def repair(check: Callable, rho: float, *, max_rho: float = 1.0, steps: int = 30):
+    """The smallest ``rho' in [rho, max_rho]`` at which ``check(rho')`` passes, for a check that
+    is monotone in rho (it only relaxes as rho grows).
+
+    ``check(r)`` returns ``(ok, info)``.  Returns ``(rho', info)`` for the
+    smallest passing rate found (``rho`` itself when it passes), or None when
+    even ``max_rho`` fails.  The bisection stops at a width of 1e-7.
+    """
+    ok, info = check(rho)
+    if ok:
+        return rho, info
+    ok_hi, info_hi = check(max_rho)
+    if not ok_hi:
+        return None
+    lo, hi, best = rho, max_rho, (max_rho, info_hi)
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        ok, info = check(mid)
+        if ok:
+            hi, best = mid, (mid, info)
+        else:
+            lo = mid
+        if hi - lo < 1e-7:
+            break
+    return best
+
+
 def verify_or_repair(P, coeffs, A_hat, B_hat, maps, rho, margin, *, max_rho=1.0, steps=30) -> dict | None:
     """Verify a point at ``rho``; if it fails, find the smallest ``rho' <= max_rho`` at which
     exactly this point verifies (the check is monotone in rho: (LMI) and (ZF) only relax as rho
@@ -157,23 +192,14 @@ def verify_or_repair(P, coeffs, A_hat, B_hat, maps, rho, margin, *, max_rho=1.0,
     a dict with the verified ``rho`` (possibly larger than asked), ``P``,
     ``coeffs`` and ``margins``, or None.
     """
-    ok, margins, Pc, cc = verify_point(P, coeffs, A_hat, B_hat, maps, rho, margin)
-    if ok:
-        return {"rho": rho, "P": Pc, "coeffs": cc, "margins": margins}
-    ok_hi, m_hi, P_hi, c_hi = verify_point(P, coeffs, A_hat, B_hat, maps, max_rho, margin)
-    if not ok_hi:
+    def check(r):
+        ok, margins, Pc, cc = verify_point(P, coeffs, A_hat, B_hat, maps, r, margin)
+        return ok, (margins, Pc, cc)
+
+    found = repair(check, rho, max_rho=max_rho, steps=steps)
+    if found is None:
         return None
-    lo, hi, best = rho, max_rho, (max_rho, m_hi, P_hi, c_hi)
-    for _ in range(steps):
-        mid = 0.5 * (lo + hi)
-        ok, margins, Pc, cc = verify_point(P, coeffs, A_hat, B_hat, maps, mid, margin)
-        if ok:
-            hi, best = mid, (mid, margins, Pc, cc)
-        else:
-            lo = mid
-        if hi - lo < 1e-7:
-            break
-    r, margins, Pc, cc = best
+    r, (margins, Pc, cc) = found
     return {"rho": r, "P": Pc, "coeffs": cc, "margins": margins}
 
 

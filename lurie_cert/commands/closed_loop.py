@@ -45,7 +45,7 @@ def register(sub):
                    help="rate at which a regional ellipsoid is maximised (default: halfway between the "
                         "loop's rate at the origin and 1)")
     p.add_argument("--solver", choices=("auto", "clarabel", "scs"), default="auto",
-                   help="SDP solver (default auto: Clarabel up to 60 channels, SCS above)")
+                   help="SDP solver (default auto: Clarabel while the LMI has at most 48 rows, lifted states + channels; SCS above)")
     add_json(p)
     p.set_defaults(func=run)
 

@@ -123,7 +123,7 @@ def run(problem, solver: str, *, fallback: str | None = None, options: dict | No
     if fallback is not None:
         check_choice(fallback, SOLVERS, "fallback")
     t0 = time.perf_counter()
-    status = _solve_once(problem, solver, options)
+    status = _solve_once(problem, solver) if options is None else _solve_once(problem, solver, options)
     if fallback is not None and fallback != solver and status.startswith("solver_error"):
         solver, status = fallback, _solve_once(problem, fallback)
     return SolveRun(status, time.perf_counter() - t0, solver)

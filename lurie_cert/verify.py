@@ -370,7 +370,10 @@ def _verify_document(doc, checks, unverified, claim):
     if schema != SCHEMA:
         raise _Refused("schema", f"{schema!r} is not supported (this verifier reads {SCHEMA!r})")
     checks.append(("schema", True, SCHEMA))
-    kind = _string(doc, "kind", ("network", "lurie"))
+    kind = _string(doc, "kind", ("network", "lurie", "closed-loop"))
+    if kind == "closed-loop":
+        _verify_closed_loop(doc, checks, unverified, claim)
+        return
     regional = doc.get("status") == "regional" and isinstance(doc.get("region"), dict)
     if doc.get("certified") is not True and not regional:  # a regional document claims local certificates
         if doc.get("claim") == "measured":
@@ -386,6 +389,36 @@ def _verify_document(doc, checks, unverified, claim):
         _verify_lurie(doc, checks, claim)
     else:
         _verify_network(doc, checks, unverified, claim)
+
+
+def _verify_closed_loop(doc, checks, unverified, claim):
+    """A closed-loop document (``lurie-cert closed-loop``): its regions re-derived and re-checked in
+    numpy by :func:`lurie_cert.closed_loop.deployed.check_loop_document`."""
+    from .closed_loop.check import check_loop_document
+    from .mpc import MPCProblem
+
+    status = doc.get("status")
+    if status not in ("certified", "regional"):
+        raise _Refused("status", f"the document claims no certificate (status {status!r}, reason: "
+                                 f"{doc.get('reason')})")
+    if (doc.get("certified") is True) != (status == "certified"):
+        raise _Refused("certified", f"must be true exactly for a global claim (status {status!r})")
+    problem, qp = _problem(doc)
+    if not isinstance(problem, MPCProblem):
+        raise _Refused("problem", "a closed-loop document needs the MPC problem (the plant), not a raw QP")
+    fp = qp_fingerprint(qp)
+    claim["fingerprint"] = fp
+    if doc.get("fingerprint") != fp:
+        raise _Refused("fingerprint", f"does not match the problem stored in the document (recomputed {fp[:12]}...)")
+    checks.append(("problem", True, f"MPC problem re-condensed (N = {problem.N}); fingerprint {fp[:12]}... matches"))
+    for name, ok, detail in check_loop_document(doc, problem):
+        if not ok:
+            raise _Refused(name, detail)
+        checks.append((name, True, detail))
+    unverified.append(("moves", f"the claim assumes: {doc.get('moves')}; that the network file delivers such "
+                                "moves is what verifying the network file checks"))
+    claim.update({"kind": "closed-loop", "status": status, "rate": doc.get("rate"), "eps": doc.get("eps"),
+                  "regions": [r.get("method") for r in doc["regions"]]})
 
 
 def _verify_lurie(doc, checks, claim):

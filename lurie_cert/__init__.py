@@ -25,6 +25,7 @@ _LAZY = {
     "Verification": "verify", "verify_file": "verify", "verify_certificate": "verify",
     "GainFile": "gainfile", "load_gain": "gainfile", "save_gain": "gainfile", "qp_fingerprint": "gainfile",
     "ClosedLoop": "closed_loop", "ClosedLoopCertificate": "closed_loop", "certify_closed_loop": "closed_loop",
+    "NetworkLoopCertificate": "closed_loop", "certify_network_loop": "closed_loop", "min_layers": "closed_loop",
     # result objects (each with summary() and to_json()) and the functions that return them
     "BuildResult": "build", "NetworkSynthesis": "build", "synthesize_network": "build",
     "EvaluationReport": "netfile", "DepthBound": "bounds", "BatchResult": "fasteval", "evaluate_batch": "fasteval",

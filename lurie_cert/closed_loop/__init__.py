@@ -16,10 +16,12 @@ Two loops are certified here (the theory is ``docs/closed-loop.md``):
   with :func:`min_layers` searching the fewest layers.
 """
 
+from .deployed import FALLBACKS, NetworkLoopCertificate, certify_network_loop
 from .certificate import MAX_CHANNELS, MULTIPLIERS, ClosedLoopCertificate, certify_closed_loop
 from .lift import ClosedLoop, LoopTrajectory, NotStraddling, StateDependentThresholds, closed_loop
 from .sdp import supply_matrix, verify_loop_point
 from .search import LayerSearch, min_layers
+from .value import NoValueRegion, ValueRegion, value_region, value_upper_bound
 
 __all__ = [
     "ClosedLoop",
@@ -35,4 +37,11 @@ __all__ = [
     "MAX_CHANNELS",
     "NotStraddling",
     "StateDependentThresholds",
+    "NetworkLoopCertificate",
+    "certify_network_loop",
+    "FALLBACKS",
+    "ValueRegion",
+    "NoValueRegion",
+    "value_region",
+    "value_upper_bound",
 ]

@@ -46,6 +46,7 @@ a plant.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -138,8 +139,11 @@ class ClosedLoopCertificate:
 
     @property
     def status(self) -> str:
-        """``"certified"`` or ``"not_certified"`` (the CLI's status words)."""
-        return "certified" if self.certified else "not_certified"
+        """``"certified"`` (global), ``"regional"`` (only inside ``region``) or ``"not_certified"``:
+        the CLI's status words, as ``certify`` uses them."""
+        if not self.certified:
+            return "not_certified"
+        return "regional" if self.region is not None else "certified"
 
     @property
     def regional(self) -> bool:
@@ -192,7 +196,8 @@ class ClosedLoopCertificate:
         ``region`` (None when global), ``lower_bound``, ``reason``, then the details."""
         out = {
             "status": self.status,
-            "certified": bool(self.certified),
+            # true for a global certificate only: a regional one holds inside `region` alone
+            "certified": self.status == "certified",
             "rate": self.rate,
             "layers_per_step": self.layers_per_step,
             "warm_start": bool(self.warm_start),
@@ -210,10 +215,38 @@ class ClosedLoopCertificate:
             "notes": list(self.notes),
         }
         if self.loop is not None:
-            out.update({"saturate": bool(self.loop.saturate), "channels": int(self.loop.n_channels),
-                        "lifted_states": int(self.loop.n_state),
-                        "scaling": self.loop.net.scaling, "units": int(self.loop.net.n_units)})
+            loop = self.loop
+            out.update({"saturate": bool(loop.saturate), "channels": int(loop.n_channels),
+                        "lifted_states": int(loop.n_state), "scaling": loop.net.scaling,
+                        "scale": np.asarray(loop.net.scale, float), "units": int(loop.net.n_units),
+                        "gain": np.asarray(loop.gain, float)})
+            out.update(self._document())
         return jsonable(out)
+
+    def _document(self) -> dict:
+        """The certificate-document keys (schema, kind ``closed-loop``, the problem, the loop, one LMI
+        region) that ``lurie-cert verify`` re-checks; only for a verified ``repeated``-multiplier point
+        (the circle and Zames-Falb paths certify the lifted Lurie system with ``certify``)."""
+        if not self.certified or self.point is None or "N" not in self.point or self.loop.exact is None:
+            return {}
+        from ..gainfile import qp_fingerprint
+        from ..mpc import condense
+        from ..verify import SCHEMA, problem_document
+
+        loop, pt = self.loop, self.point
+        member = {"method": "lmi-ellipsoid", "multiplier": self.multiplier, "rate": float(self.rate),
+                  "lyapunov": np.asarray(self.lyapunov, float), "region": None if self.region is None else "ellipsoid",
+                  "x_radius": None if self.region is None else self.region["x_radius"],
+                  "theta": float(pt.get("theta", 0.0)), "N": [np.asarray(n, float) for n in pt["N"]],
+                  "tau": None if pt.get("tau") is None else np.asarray(pt["tau"], float),
+                  "error_reach": 0.0, "ultimate_bound": 0.0}
+        return {"schema": SCHEMA, "kind": "closed-loop", "eps": 0.0, "ultimate_bound": 0.0,
+                "method": "lmi-ellipsoid", "regions": [member], "problem": problem_document(loop.problem),
+                "fingerprint": qp_fingerprint(condense(loop.problem)),
+                "loop": {"layers_per_step": loop.layers_per_step, "warm_start": bool(loop.warm_start),
+                         "saturate": bool(loop.saturate), "gain": np.asarray(loop.gain, float),
+                         "scale": np.asarray(loop.net.scale, float)},
+                "moves": "the network's own moves (the lifted loop is exact: no per-move error)"}
 
 
 def _spectral_radius(M):
@@ -303,7 +336,8 @@ def certify_closed_loop(problem: MPCProblem, *, layers_per_step: int | None, war
                         multiplier: str = "repeated", saturate: bool = True, regional: bool = True,
                         regional_rate: float | None = None, rate_tol: float = 1e-3, margin: float = 1e-8,
                         solver: str = "auto", simulate: bool = True, seed: int = 0,
-                        progress: Callable[[str], Any] | None = None) -> ClosedLoopCertificate:
+                        progress: Callable[[str], Any] | None = None,
+                        deadline: float | None = None) -> ClosedLoopCertificate:
     """Certify the closed loop of ``problem``'s plant under a ``J``-layer network.
 
     Parameters
@@ -342,6 +376,9 @@ def certify_closed_loop(problem: MPCProblem, *, layers_per_step: int | None, war
     seed : int, optional
     progress : callable, optional
         Called with one-line strings.
+    deadline : float, optional
+        A ``time.monotonic()`` value after which no further SDP is solved
+        (what was verified by then is kept; the reason says the budget ended).
 
     Returns
     -------
@@ -370,6 +407,9 @@ def certify_closed_loop(problem: MPCProblem, *, layers_per_step: int | None, war
     def say(msg):
         if progress is not None:
             progress(msg)
+
+    def out_of_time():
+        return deadline is not None and time.monotonic() > deadline
 
     # ---- lower bounds: linear gains in the class certified; with all inputs bounded, ρ(A)
     rho_origin = _spectral_radius(loop.A)  # every channel in its dead zone: the loop at the origin
@@ -407,7 +447,7 @@ def certify_closed_loop(problem: MPCProblem, *, layers_per_step: int | None, war
     best = None  # (rate, P, margins, region, multiplier label, bound constant)
     if global_reason is None:
         say(f"{loop.label}: global certificate ({multiplier})")
-        best = _global(loop, multiplier, lower, rate_tol, margin, solver_name, stats, say)
+        best = _global(loop, multiplier, lower, rate_tol, margin, solver_name, stats, say, out_of_time)
         if best is None:
             global_reason = (f"no verified global certificate with the {multiplier} multiplier "
                              f"(bisection on the rate in ({lower:.4g}, 1) to {rate_tol:g})")
@@ -422,9 +462,10 @@ def certify_closed_loop(problem: MPCProblem, *, layers_per_step: int | None, war
             raise InputError(f"regional_rate {rate_r:g} is not above the loop's rate at the origin "
                              f"{rho_origin:.6g} (no constraint active): no certificate can give it")
         say(f"{loop.label}: regional certificate at rate {rate_r:.6g}")
-        best = _regional(loop, multiplier, rate_r, margin, solver_name, stats, say)
+        best = _regional(loop, multiplier, rate_r, margin, solver_name, stats, say, out_of_time)
         if best is None:
-            return refuse(f"{global_reason}; and no verified regional certificate at rate {rate_r:.6g}")
+            spent = " (the time budget ended the search)" if out_of_time() else ""
+            return refuse(f"{global_reason}; and no verified regional certificate at rate {rate_r:.6g}{spent}")
         notes.append(global_reason)
     rate, P, margins, region, mult_label, const, point = best
     sim = None
@@ -527,7 +568,7 @@ def _simulation_starts(loop, P, region, *, seed, count=24):
     return Z * base * 10.0 ** rng.uniform(-1.0, 2.0, size=(count, 1))
 
 
-def _global(loop, multiplier, lower, rate_tol, margin, solver_name, stats, say):
+def _global(loop, multiplier, lower, rate_tol, margin, solver_name, stats, say, out_of_time):
     if multiplier in ("circle", "zames-falb"):
         from ..certify import certify_rate
 
@@ -554,6 +595,8 @@ def _global(loop, multiplier, lower, rate_tol, margin, solver_name, stats, say):
     sdp = _LoopSDP(loop, repeated=True, theta=0.0, objective="slack", solver=solver_name)
 
     def attempt(rho):
+        if out_of_time():
+            return None
         run = sdp.solve(rho)
         stats["n_solves"] += 1
         stats["solve_time"] += run.seconds
@@ -573,12 +616,15 @@ def _global(loop, multiplier, lower, rate_tol, margin, solver_name, stats, say):
     return best["rho"], best["P"], best["margins"], None, "repeated", 1.0, best["point"]
 
 
-def _regional(loop, multiplier, rate, margin, solver_name, stats, say):
+def _regional(loop, multiplier, rate, margin, solver_name, stats, say, out_of_time):
     """Largest verified invariant ellipsoid at ``rate`` over θ in a grid (module docstring)."""
     L, M, d = _initial_map(loop)
     rho_origin = _spectral_radius(loop.A)
     best = None
     for theta in _THETAS:
+        if out_of_time():
+            say("  the time budget is spent: no further regional solve")
+            break
         sdp = _LoopSDP(loop, repeated=multiplier == "repeated", theta=theta, objective="region", L=L,
                        solver=solver_name)
         # Solve a little below the rate asked and verify at the rate asked: the
@@ -600,11 +646,13 @@ def _regional(loop, multiplier, rate, margin, solver_name, stats, say):
         if not (np.isfinite(beta) and beta > 0):
             continue
         # Region {ξ' P_reg ξ <= 1}: (LMI) is homogeneous in (P, N, τ), so the whole
-        # point is divided by β and still verifies (checked again below).
-        point = {"P": pt["P"] / beta, "N": [N / beta for N in pt["N"]],
-                 "tau": None if pt["tau"] is None else pt["tau"] / beta, "theta": theta, "rate": r}
+        # point is divided by β and still verifies (checked again below); β is shrunk
+        # by 1e-7 so that the ellipsoid stays inside the slabs when re-checked in rounding.
+        s = (1.0 + 1e-7) / beta
+        point = {"P": pt["P"] * s, "N": [N * s for N in pt["N"]],
+                 "tau": None if pt["tau"] is None else pt["tau"] * s, "theta": theta, "rate": r}
         ok, margins = verify_loop_point(loop, point, r, margin)
-        if not ok:
+        if not ok or not _region_level(loop, point["P"], theta) >= 1.0:
             continue
         rx = _x_radius(point["P"], L, M, d)
         say(f"  theta {theta:g}: verified at rate {r:.6g}, x-radius {rx:.4g}")

@@ -50,7 +50,15 @@ def check_loop_document(doc: dict, problem) -> list:
                 return out
         elif method == "lmi-ellipsoid":
             try:
-                loop = closed_loop(problem, layers_per_step=None)
+                spec = doc.get("loop")
+                if spec is None:  # the exact MPC loop (the loop under a network file)
+                    loop = closed_loop(problem, layers_per_step=None)
+                else:
+                    J = spec["layers_per_step"]
+                    loop = closed_loop(problem, layers_per_step=None if J is None else int(J),
+                                       warm_start=bool(spec["warm_start"]), saturate=bool(spec["saturate"]),
+                                       gain=np.array(spec["gain"], dtype=float),
+                                       scaling=np.array(spec["scale"], dtype=float))
                 P = np.array(reg["lyapunov"], dtype=float)
                 rate = float(reg["rate"])
                 point = {"P": P, "N": [np.array(n, dtype=float) for n in reg["N"]],

@@ -168,9 +168,7 @@ def _lmi_member(problem, eps, deadline, say):
     cert = certify_closed_loop(problem, layers_per_step=None, simulate=False, progress=say)
     if not cert.certified or cert.point is None:
         return None, f"LMI ellipsoid: {cert.reason}"
-    # (LMI) is homogeneous in (P, N, tau): the point scaled by s > 1 still verifies, and its
-    # ellipsoid {x'Px <= 1} shrinks inside the slabs with room for the re-check's rounding
-    s = 1.0 + 1e-7
+    s = 1.0  # the point as verified (its ellipsoid has room inside the slabs already)
     pt = cert.point
     P = s * np.asarray(cert.lyapunov, float)
     Lp = np.linalg.cholesky(0.5 * (P + P.T))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -39,6 +40,7 @@ class LayerSearch:
     max_layers: int
     warm_start: bool
     x_radius: float | None = None
+    stopped: str | None = None
 
     METHOD = ("doubling from J = 1, then bisection between the last failure and the first success "
               "(assumes certifiability is monotone in J there)")
@@ -60,6 +62,8 @@ class LayerSearch:
             return None
         where = f" from every ||x0|| <= {self.x_radius:g}" if self.x_radius is not None else ""
         start = "warm-started" if self.warm_start else "cold-started"
+        if self.stopped:
+            return f"no layer count tried certifies the {start} loop{where}: {self.stopped}"
         return f"no layer count up to {self.max_layers} certifies the {start} loop{where}"
 
     def summary(self) -> str:
@@ -79,18 +83,23 @@ class LayerSearch:
             out = {"status": "not_certified", "certified": False, "rate": None, "layers_per_step": None,
                    "warm_start": self.warm_start, "region": None, "lower_bound": None, "reason": self.reason}
         out["search"] = {"method": self.METHOD, "max_layers": self.max_layers, "x_radius": self.x_radius,
+                         "stopped": self.stopped,
                          "tried": [{"layers_per_step": j, "certified": ok} for j, ok in self.tried]}
         return jsonable(out)
 
 
 def min_layers(problem: MPCProblem, *, warm_start: bool = True, max_layers: int = 16, x_radius: float | None = None,
-               progress: Callable[[str], Any] | None = None, **options: Any) -> LayerSearch:
+               progress: Callable[[str], Any] | None = None, time_budget: float | None = None,
+               **options: Any) -> LayerSearch:
     """Fewest layers per sample whose loop is certified (doubling, then bisection).
 
     Doubles ``J = 1, 2, 4, ...`` up to ``max_layers`` until a certificate is
     found, then bisects between the last failure and the first success.
     The bisection assumes that certifiability is monotone in ``J`` between
     those two; the ``J`` returned is certified (verified) either way.
+    With ``x_radius``, the doubling stops when the regional radius levels off
+    (it grows by less than 5 % from one ``J`` to the next, still short of
+    ``x_radius``): more layers then bring the ball no nearer.
 
     Parameters
     ----------
@@ -104,6 +113,8 @@ def min_layers(problem: MPCProblem, *, warm_start: bool = True, max_layers: int 
         (``region["x_radius"]``) has at least this radius.
     progress : callable, optional
         Called with one-line strings.
+    time_budget : float, optional
+        Seconds; no further ``J`` is tried (nor SDP solved) once they are spent.
     **options
         Passed to :func:`certify_closed_loop` (``gain``, ``scaling``,
         ``multiplier``, ...).
@@ -122,26 +133,49 @@ def min_layers(problem: MPCProblem, *, warm_start: bool = True, max_layers: int 
     _progress_iv(progress)
     if "layers_per_step" in options:
         raise InputError("layers_per_step: min_layers searches it; give max_layers instead")
+    if time_budget is not None:
+        time_budget = _number(time_budget, "time_budget")
+        if not time_budget > 0:
+            raise InputError(f"time_budget: expected a positive number of seconds, found {time_budget}")
+    deadline = None if time_budget is None else time.monotonic() + time_budget
     tried = {}
+    stopped = None
+
+    def radius(J):
+        cert = tried[J][1]
+        return cert.region["x_radius"] if cert.certified and cert.region is not None else None
 
     def ok(J):
         if J not in tried:
             if progress is not None:
                 progress(f"min-layers: trying J = {J}")
             cert = certify_closed_loop(problem, layers_per_step=J, warm_start=warm_start, progress=progress,
-                                       **options)
+                                       deadline=deadline, **options)
             good = cert.certified and (x_radius is None or cert.region is None
                                        or cert.region["x_radius"] >= x_radius)
             tried[J] = (good, cert)
+            if progress is not None:
+                r = radius(J)
+                progress(f"min-layers: J = {J} " + ("certified" if good else "not certified")
+                         + ("" if r is None else f" (regional, ||x0|| <= {r:.4g})"))
         return tried[J][0]
 
     J, last_bad = 1, 0
     while J <= max_layers and not ok(J):
         last_bad = J
+        if deadline is not None and time.monotonic() > deadline:
+            stopped = f"the time budget of {time_budget:g} s ended the search after J = {J}"
+            break
+        prev = [j for j in tried if j < J]
+        if x_radius is not None and prev and radius(J) is not None and radius(max(prev)) is not None \
+                and radius(J) < 1.05 * radius(max(prev)):
+            stopped = (f"the regional radius levels off ({radius(max(prev)):.4g} at J = {max(prev)}, "
+                       f"{radius(J):.4g} at J = {J}) below the {x_radius:g} asked")
+            break
         J = min(2 * J, max_layers) if J < max_layers else J + 1
     marks = lambda: tuple(sorted((j, g) for j, (g, _) in tried.items()))  # noqa: E731
-    if J > max_layers:
-        return LayerSearch(None, marks(), int(max_layers), warm_start, x_radius)
+    if stopped is not None or J > max_layers:
+        return LayerSearch(None, marks(), int(max_layers), warm_start, x_radius, stopped)
     lo, hi = last_bad, J
     while hi - lo > 1:
         mid = (lo + hi) // 2

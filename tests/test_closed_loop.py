@@ -1,10 +1,13 @@
-"""Closed-loop certificates: the plant under a J-layer network (lurie_cert.closed_loop).
+"""Closed-loop certificates: the plant under a network file as deployed, and under a J-layer network.
 
 The tests know the answer by simulation: the lifted Lurie system reproduces
 the actual network code sample by sample, and no simulated trajectory of the
 actual loop (network via ``unroll``, actuator clip, plant) decays slower than
 its certified rate, globally on the seed and inside the region on AFTI-16
 (``examples/suite/afti16.toml``: open-loop unstable, input bounds only).
+The loop under a network file is simulated with the file's own evaluation
+(``evaluate_batch``: polish, law certificates), and its value-function
+region is checked against the exact solver state by state.
 """
 
 import json
@@ -28,7 +31,7 @@ from conftest import PAPER_TOML, ROOT
 MARGIN = 1e-8
 SUITE = ROOT / "examples" / "suite"
 AFTI16_TOML = SUITE / "afti16.toml"
-#: The keys of the command's JSON (issue 12), for every outcome.
+#: The keys of the command's JSON, for every outcome.
 KEYS = {"status", "certified", "rate", "layers_per_step", "warm_start", "region", "lower_bound", "reason"}
 
 
@@ -325,13 +328,13 @@ def test_cli_afti16_is_regional_never_global(capsys):
                           "--multiplier", "circle", "--json")
     data = json.loads(out)
     assert KEYS <= set(data)
-    assert code == (0 if data["certified"] else 1)
-    assert not (data["certified"] and data["region"] is None)
-    if data["certified"]:
+    # a regional result is status "regional", certified false and exit 1, as `certify` says it
+    assert code == 1 and data["certified"] is False
+    if data["status"] == "regional":
         assert data["region"]["x_radius"] > 0 and 0 < data["rate"] < 1
         assert any("only regional" in n for n in data["notes"])
     else:
-        assert "only regional" in data["reason"]
+        assert data["status"] == "not_certified" and "only regional" in data["reason"]
 
 
 @pytest.mark.parametrize("argv,needle", [
@@ -426,3 +429,198 @@ def test_zames_falb_bound_carries_its_constant(seed):
     rng = np.random.default_rng(2)
     for x0 in 200 * rng.standard_normal((4, 2)):
         assert _decay_ok(c, c.loop.simulate(x0, 60))
+
+
+# --------------------------------------------------------------------------
+# the loop under a network file, as deployed
+
+DI_TEXT = """
+[system]
+A = [[1.0, 1.0], [0.0, 1.0]]
+B = [[0.0], [1.0]]
+[cost]
+Q = [[1.0, 0.0], [0.0, 0.0]]
+R = [[0.1]]
+[horizon]
+N = 15
+[constraints]
+u_min = [-1.0]
+u_max = [1.0]
+"""
+
+
+@pytest.fixture(scope="module")
+def di_net(tmp_path_factory):
+    """A double integrator with the longer horizon N = 15, built into a network file (tol 1e-6)."""
+    d = tmp_path_factory.mktemp("di15")
+    (d / "di15.toml").write_text(DI_TEXT)
+    code = main(["build", str(d / "di15.toml"), "--tol", "1e-6", "--state-box", "-5:5,-5:5",
+                 "--out", str(d / "di15.npz"), "--samples", "200"])
+    assert code == 0
+    return d
+
+
+@pytest.fixture(scope="module")
+def di_cert(di_net):
+    from lurie_cert.closed_loop import certify_network_loop
+    from lurie_cert.netfile import load_network
+
+    built = load_network(di_net / "di15.npz")
+    return built, certify_network_loop(built)
+
+
+def _deployed_loop(built, X, steps):
+    """The loop as deployed: the file's evaluation (polish, law certificates) at every sample, then the plant."""
+    from lurie_cert.fasteval import evaluate_batch
+
+    A, B = np.asarray(built.problem.A), np.asarray(built.problem.B)
+    traj = [X]
+    for _ in range(steps):
+        res = evaluate_batch(built, X)
+        assert np.all(res.bound <= built.tol)  # every move certified within eps: the claim's premise
+        X = X @ A.T + res.U @ B.T
+        traj.append(X)
+    return np.array(traj)
+
+
+def test_value_region_terminal_condition_holds_on_its_sublevel_set(di_cert):
+    """The region theorem, checked state by state with the exact solver: wherever V_N <= c the optimal
+    terminal state admits the LQR move (the premise of the decrease), so the proof's conclusion is met
+    on random states of the set; and states far outside it are not in the region."""
+    from lurie_cert.closed_loop import value_upper_bound
+    from lurie_cert.exact import solve_exact
+    from lurie_cert.mpc import condense
+
+    built, cert = di_cert
+    reg = next(r for r in cert.regions if r["method"] == "value-function")
+    problem = built.problem
+    rng = np.random.default_rng(3)
+    X = rng.uniform(-3, 3, size=(3000, 2))
+    V = value_upper_bound(problem, X)
+    X = X[V <= reg["decrease_level"]][:300]
+    assert X.shape[0] > 20
+    U = np.asarray(solve_exact(condense(problem), X).u)
+    Phi, Gam = problem.prediction_matrices()
+    zN = X @ Phi[-2:].T + U @ Gam[-2:].T
+    P, A, B, R = problem.P, problem.A, problem.B, problem.R
+    K = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    assert np.all(np.abs(zN @ K.T) <= 1.0 + 1e-9)
+    assert not cert.in_region(np.array([[12.0, 9.0]]))[0]
+
+
+def test_deployed_loop_from_every_state_in_region_converges_no_slower_than_certified(di_cert):
+    """Soundness by simulation: the deployed network loop from every state reported in_region stays in the
+    region, and V_N(x_k) <= C rate^(2k) V_N(x_0) + b at every sample."""
+    from lurie_cert.closed_loop import value_upper_bound
+
+    built, cert = di_cert
+    assert cert.status == "regional" and not cert.certified
+    reg = next(r for r in cert.regions if r["method"] == "value-function")
+    X = np.random.default_rng(4).uniform(-2.5, 2.5, size=(400, 2))
+    inside = cert.in_region(X)
+    X0 = X[inside]
+    assert X0.shape[0] >= 5
+    traj = _deployed_loop(built, X0, 40)
+    V = np.array([value_upper_bound(built.problem, Xk) for Xk in traj])
+    k = np.arange(traj.shape[0])[:, None]
+    bound = reg["bound_constant"] * reg["rate"] ** (2 * k) * V[0][None, :] + reg["ultimate_bound"]
+    assert np.all(V <= bound * (1 + 1e-9) + 1e-12)
+    assert np.all(V <= reg["decrease_level"])
+    assert np.all(np.linalg.norm(traj[-1], axis=1) <= 1e-2 * np.maximum(np.linalg.norm(X0, axis=1), 1))
+
+
+def test_network_loop_cli_document_verify_and_per_state_report(di_net, capsys, tmp_path):
+    net = str(di_net / "di15.npz")
+    states = tmp_path / "X.npy"
+    X = np.array([[0.1, 0.0], [12.0, 9.0], [-0.5, 0.2]])
+    np.save(states, X)
+    report = tmp_path / "R.json"
+    code, out, err = _cli(capsys, "closed-loop", net, "--states", str(states), "--report", str(report), "--json")
+    assert code == 1, err  # regional: exit 1, as certify
+    doc = json.loads(out)
+    assert doc["status"] == "regional" and doc["certified"] is False and doc["schema"]
+    assert doc["eps"] == 1e-6 and doc["ultimate_bound"] > 0 and 0 < doc["rate"] < 1
+    assert {r["method"] for r in doc["regions"]} >= {"value-function"}
+    assert doc["network"]["gain"] is not None and doc["network"]["scaling"]
+    rep = json.loads(report.read_text())
+    assert rep["in_region"] == [True, False, True] and doc["states"]["in_region"] == 2
+    path = tmp_path / "cert.json"
+    path.write_text(json.dumps(doc))
+    code, out, err = _cli(capsys, "verify", str(path))
+    assert code == 0, out
+    for edit in ("level", "rate", "lyapunov"):
+        forged = json.loads(json.dumps(doc))
+        for reg in forged["regions"]:
+            if edit == "level" and reg["method"] == "value-function":
+                reg["level"] *= 1.01
+            if edit == "rate":
+                reg["rate"] *= 0.99
+            if edit == "lyapunov" and reg["method"] == "lmi-ellipsoid":
+                reg["lyapunov"][0][0] *= 0.9
+        if edit == "rate":
+            forged["rate"] *= 0.99
+        if forged == doc:
+            continue
+        path.write_text(json.dumps(forged))
+        code, out, err = _cli(capsys, "verify", str(path))
+        assert code == 1 and "REFUSED" in out, edit
+
+
+def test_seed_network_loop_is_global_with_exit_0(tmp_path, capsys):
+    code = main(["build", str(PAPER_TOML), "--tol", "1e-6", "--state-box", "-200:200,-200:200",
+                 "--out", str(tmp_path / "seed.npz"), "--samples", "200"])
+    assert code == 0
+    capsys.readouterr()
+    code, out, err = _cli(capsys, "closed-loop", str(tmp_path / "seed.npz"), "--fallback", "exact", "--json")
+    doc = json.loads(out)
+    assert code == 0 and doc["status"] == "certified" and doc["certified"] is True, doc["reason"]
+    assert doc["fallback"] == "exact" and "--fallback exact" in doc["moves"]
+
+
+def test_state_constraints_exact_loop_is_recursively_feasible_in_the_region():
+    """With state constraints the value-function region is certified for the exact loop (eps = 0): every
+    simulated exact trajectory from inside stays feasible and V_N never increases; eps > 0 is refused
+    with the reason."""
+    from lurie_cert.closed_loop import NoValueRegion, value_region, value_upper_bound
+
+    problem = load_problem(SUITE / "double_integrator_velocity.toml")
+    with pytest.raises(NoValueRegion, match="state constraints with a per-move error"):
+        value_region(problem, eps=1e-6)
+    reg = value_region(problem, eps=0.0)
+    X = np.random.default_rng(5).uniform(-2, 2, size=(300, 2))
+    V0 = value_upper_bound(problem, X)
+    starts = X[V0 <= reg.level][:8]
+    assert starts.shape[0] >= 3
+    for x0 in starts:
+        cl = simulate_mpc(problem, x0, 25)
+        V = value_upper_bound(problem, cl.x)
+        assert np.all(np.isfinite(V))  # feasible at every sample
+        assert np.all(np.diff(V) <= 1e-9 * max(1.0, V[0]))
+
+
+def test_a_terminal_cost_that_is_not_the_dare_solution_is_refused_with_the_reason():
+    from lurie_cert.closed_loop import NoValueRegion, value_region
+
+    problem = load_problem(SUITE / "masses.toml")  # P = I, given explicitly
+    with pytest.raises(NoValueRegion, match="DARE"):
+        value_region(problem, eps=1e-6)
+
+
+def test_j_layer_regional_document_is_verified_and_refused_when_edited(afti_cert, tmp_path, capsys):
+    doc = afti_cert.to_json()
+    assert doc["status"] == "regional" and doc["certified"] is False and doc["kind"] == "closed-loop"
+    path = tmp_path / "a.json"
+    path.write_text(json.dumps(doc))
+    code, out, err = _cli(capsys, "verify", str(path))
+    assert code == 0, out
+    doc["regions"][0]["rate"] = doc["rate"] = doc["rate"] - 2e-4
+    path.write_text(json.dumps(doc))
+    code, out, err = _cli(capsys, "verify", str(path))
+    assert code == 1 and "REFUSED" in out
+
+
+def test_min_layers_stops_when_the_radius_levels_off(make_problem):
+    p = load_problem(SUITE / "double_integrator.toml")
+    search = min_layers(p, warm_start=False, max_layers=16, x_radius=50.0, time_budget=120)
+    assert not search.certified and search.stopped and "levels off" in search.stopped
+    assert max(j for j, _ in search.tried) < 16

@@ -6,13 +6,13 @@ Two loops are certified here (the theory is ``docs/closed-loop.md``):
   move is the file's certified evaluation (polish, law certificates, the
   exact fallback), so the deployed loop is the MPC loop up to a certified
   per-sample error ε.  Regions are sublevel sets of the MPC value function
-  (:mod:`lurie_cert.closed_loop.value`, Limon, Alamo, Salas & Camacho, IEEE
+  (``lurie_cert.closed_loop.value``, Limon, Alamo, Salas & Camacho, IEEE
   TAC 2006) and invariant ellipsoids of the exact loop made robust to ε; the
   result is a certificate document that ``lurie-cert verify`` re-checks;
 * the loop under an **unpolished J-layer network**
   (:func:`certify_closed_loop`): the plant and the ``J`` layers lifted to one
-  Lurie system (:mod:`lurie_cert.closed_loop.lift`), certified by one LMI
-  (:mod:`lurie_cert.closed_loop.sdp`, :mod:`lurie_cert.closed_loop.certificate`),
+  Lurie system (``lurie_cert.closed_loop.lift``), certified by one LMI
+  (``lurie_cert.closed_loop.sdp``, ``lurie_cert.closed_loop.certificate``),
   with :func:`min_layers` searching the fewest layers.
 """
 

@@ -59,7 +59,7 @@ from ..errors import InputError
 from ..mpc import MPCProblem
 from .lift import (ClosedLoop, NotStraddling, StateDependentThresholds, _flag, _progress_iv, _readonly,
                    closed_loop)
-from .sdp import _LoopSDP, _margin_of, _theta_vector, _verify_or_repair, verify_loop_point
+from .sdp import _LoopSDP, _margin_of, _region_level, _verify_or_repair, verify_loop_point
 
 __all__ = ["ClosedLoopCertificate", "certify_closed_loop", "MULTIPLIERS", "MAX_CHANNELS"]
 
@@ -292,24 +292,6 @@ def _x_radius(P, L, M, d):
         with np.errstate(divide="ignore"):
             r = min(r, float(np.min(np.where(nrm > 0, d / nrm, np.inf))))
     return r
-
-
-def _region_level(loop, P, theta):
-    """Largest β with ``{ξ'Pξ <= β}`` inside every slab ``|θ_c C_c ξ| <= d_c`` (exact, numpy)."""
-    th = _theta_vector(loop, theta)
-    if not th.any():
-        return math.inf
-    Pinv = np.linalg.inv(P)
-    Pinv = 0.5 * (Pinv + Pinv.T)
-    beta = math.inf
-    for c in np.flatnonzero(th):
-        g = th[c] * loop.C[c]
-        s = float(g @ Pinv @ g)
-        if s <= 0:
-            continue
-        d = _margin_of(loop.lo[c], loop.hi[c])
-        beta = min(beta, d * d / s)
-    return beta
 
 
 def _simulated_rate(loop, P, starts, steps, const=1.0):

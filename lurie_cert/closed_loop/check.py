@@ -27,8 +27,7 @@ def check_loop_document(doc: dict, problem) -> list:
     Returns a list of ``(name, ok, detail)``; the first failure ends it.
     """
     from .lift import closed_loop
-    from .certificate import _region_level
-    from .sdp import verify_loop_point
+    from .sdp import _region_level, verify_loop_point
 
     out = []
     regions = doc.get("regions")

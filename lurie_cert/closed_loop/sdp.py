@@ -211,3 +211,21 @@ def _theta_vector(loop, theta):
     """θ per channel: θ where the margin ``0 < d_c < inf``, else 0 (the global sector)."""
     d = np.array([_margin_of(a, b) for a, b in zip(loop.lo, loop.hi)])
     return np.where(np.isfinite(d) & (d > 0), float(theta), 0.0)
+
+
+def _region_level(loop, P, theta):
+    """Largest β with ``{ξ'Pξ <= β}`` inside every slab ``|θ_c C_c ξ| <= d_c`` (exact, numpy)."""
+    th = _theta_vector(loop, theta)
+    if not th.any():
+        return math.inf
+    Pinv = np.linalg.inv(P)
+    Pinv = 0.5 * (Pinv + Pinv.T)
+    beta = math.inf
+    for c in np.flatnonzero(th):
+        g = th[c] * loop.C[c]
+        s = float(g @ Pinv @ g)
+        if s <= 0:
+            continue
+        d = _margin_of(loop.lo[c], loop.hi[c])
+        beta = min(beta, d * d / s)
+    return beta

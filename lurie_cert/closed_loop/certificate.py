@@ -227,7 +227,7 @@ class ClosedLoopCertificate:
         """The certificate-document keys (schema, kind ``closed-loop``, the problem, the loop, one LMI
         region) that ``lurie-cert verify`` re-checks; only for a verified ``repeated``-multiplier point
         (the circle and Zames-Falb paths certify the lifted Lurie system with ``certify``)."""
-        if not self.certified or self.point is None or "N" not in self.point or self.loop.exact is None:
+        if not self.certified or self.point is None or "N" not in self.point:
             return {}
         from ..gainfile import qp_fingerprint
         from ..mpc import condense

@@ -31,7 +31,12 @@ informational and reported so):
 ``kind``
     ``"network"``: the error dynamics of an unrolled MPC network,
     ``e+ = K e + (I-K) D φ(e)`` with φ diagonal and slope-restricted in
-    [0, 1] (docs/design-notes.md §1); or ``"lurie"``: a general Lurie system.
+    [0, 1] (docs/design-notes.md §1); or ``"lurie"``: a general Lurie system;
+    or ``"closed-loop"`` (``lurie-cert closed-loop --json``): regions of the
+    plant's loop (``regions``: value-function sublevel sets and LMI
+    ellipsoids, with ``rate`` and ``ultimate_bound``, for a per-move error
+    ``eps``), each re-derived from ``problem`` and re-checked in numpy
+    (``docs/closed-loop.md``).
 ``certified``, ``rate``
     The claim: ``true`` and the rate ρ in (0, 1).
 ``lyapunov``

@@ -290,6 +290,7 @@ def test_cli_seed_json(capsys):
     assert data["certified"] is True and data["status"] == "certified" and data["region"] is None
     assert data["layers_per_step"] == 1 and data["warm_start"] is False and data["reason"] is None
     assert data["lower_bound"] <= data["rate"] < 1
+    assert np.array(data["gain"]).shape == (data["units"], data["units"]) and data["scaling"] == "jacobi"
     code, out, err = _cli(capsys, "closed-loop", str(PAPER_TOML), "--layers-per-step", "1")
     assert code == 0 and out.startswith("CERTIFIED (global): 1 layer per sample, warm-started")
 

@@ -19,6 +19,7 @@ regions and rates are certified.
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -33,9 +34,10 @@ from lurie_cert.suite import load_suite_problem
 
 ROOT = Path(__file__).resolve().parent.parent
 OUT = ROOT / "reports" / "closed_loop.md"
+DATA = ROOT / "reports" / "closed_loop.json"
 TOL = 1e-6
 #: Samples simulated per problem and box scale; convergence means ||x_K|| <= 1e-3 max(||x_0||, 1).
-STEPS = {"afti16": 600, "afti16_pitch": 600}
+STEPS = {"afti16": 400}
 DEFAULT_STEPS = 300
 SCALES = (1.0, 0.5, 1 / 3)
 
@@ -71,7 +73,8 @@ def _simulate(built, X, steps):
 
 def _decay(built, cert, X0, steps):
     """Slowest simulated per-sample decay of sqrt(V_N) from states in the value-function region,
-    max over k of ((V_k - b) / V_0)^(1/(2k)) while V_k - b > 0 (b the ultimate bound)."""
+    max over k of ((V_k - b) / (C V_0))^(1/(2k)) while V_k - b > 0 (b the ultimate bound, C the
+    certified constant): the certificate says it never exceeds the rate."""
     reg = next((r for r in cert.regions if r["method"] == "value-function"), None)
     if reg is None or X0.shape[0] == 0:
         return None
@@ -86,11 +89,39 @@ def _decay(built, cert, X0, steps):
             excess = V - reg["ultimate_bound"]
             pos = excess > 0
             if pos.any():
-                worst = max(worst, float(np.max((excess[pos] / V0[pos]) ** (1.0 / (2 * k)))))
+                ratio = excess[pos] / (reg["bound_constant"] * V0[pos])
+                worst = max(worst, float(np.max(ratio ** (1.0 / (2 * k)))))
     return worst
 
 
+def _state_constrained(problem):
+    return bool(np.any(np.isfinite(problem.x_min)) or np.any(np.isfinite(problem.x_max)))
+
+
+def _row_state_constrained(name, problem, lo, hi, samples, rng):
+    """No network is built: with eps > 0 the value-function argument is refused for a state-constrained
+    problem (the reason below), and the LMI path needs input bounds only; the exact loop's region is
+    measured instead."""
+    t0 = time.perf_counter()
+    row = {"name": name, "built": False, "state_constrained": True}
+    try:
+        value_region(problem, eps=TOL)
+    except NoValueRegion as exc:
+        row["reason"] = f"the deployed loop (eps = {TOL:g}): {exc}"
+    try:
+        reg = value_region(problem, eps=0.0)
+        X = rng.uniform(lo / 3, hi / 3, size=(samples, problem.n))
+        row["exact_value_share"] = float(np.mean(value_upper_bound(problem, X) <= reg.level))
+        row["exact_rate"] = reg.rate
+    except NoValueRegion as exc:
+        row["exact_value_reason"] = str(exc)
+    row["t_cert"] = time.perf_counter() - t0
+    return row
+
+
 def _row(name, problem, lo, hi, samples, rng):
+    if _state_constrained(problem):
+        return _row_state_constrained(name, problem, lo, hi, samples, rng)
     t0 = time.perf_counter()
     try:
         res = build_network(problem, tol=TOL, box_lo=lo, box_hi=hi, check_samples=200)
@@ -103,7 +134,7 @@ def _row(name, problem, lo, hi, samples, rng):
     t_cert = time.perf_counter() - t0
     row = {"name": name, "built": True, "status": cert.status, "rate": cert.rate, "ult": cert.ultimate_bound,
            "methods": "+".join(r["method"] for r in cert.regions) or "-", "t_build": t_build, "t_cert": t_cert,
-           "reason": cert.reason, "notes": cert.notes, "shares": [], "n": problem.n,
+           "reason": cert.reason, "notes": list(cert.notes), "shares": [], "n": problem.n,
            "vrate": next((r["rate"] for r in cert.regions if r["method"] == "value-function"), None)}
     steps = STEPS.get(name, DEFAULT_STEPS)
     for scale in SCALES:
@@ -117,16 +148,18 @@ def _row(name, problem, lo, hi, samples, rng):
             conv[fin] |= cert.in_region(XK[fin])
         inside = cert.in_region(X)
         row["shares"].append((scale, int(conv.sum()), int((inside & conv).sum()), int((inside & ~conv).sum()),
-                              bad))
-        if scale == SCALES[-1]:
-            row["decay"] = _decay(built, cert, X[inside], min(steps, 200))
-    if any(np.isfinite(problem.x_min)) or any(np.isfinite(problem.x_max)):
-        try:
-            reg = value_region(problem, eps=0.0)
-            X = rng.uniform(lo / 3, hi / 3, size=(samples, problem.n))
-            row["exact_value_share"] = float(np.mean(value_upper_bound(problem, X) <= reg.level))
-        except NoValueRegion as exc:
-            row["exact_value_reason"] = str(exc)
+                              bool(bad)))
+    # the decay inside the region: states drawn in the ellipsoid x'P_N x <= level (which holds the
+    # value-function region, V_N >= x'P_N x) and kept when in the region
+    reg = next((r for r in cert.regions if r["method"] == "value-function"), None)
+    if reg is not None:
+        Z = rng.standard_normal((2000, problem.n))
+        Z *= (rng.uniform(size=(2000, 1)) ** (1 / problem.n)) / np.linalg.norm(Z, axis=1, keepdims=True)
+        Lp = np.linalg.cholesky(np.asarray(problem.P, float))
+        Xe = (Z * np.sqrt(reg["level"])) @ np.linalg.inv(Lp)
+        Xe = Xe[cert.in_region(Xe)]
+        row["decay_states"] = int(min(Xe.shape[0], 40))
+        row["decay"] = _decay(built, cert, Xe, min(steps, 200))
     return row
 
 
@@ -139,13 +172,14 @@ def _write(rows, samples, seconds):
          "MPC move. The deployed loop is then simulated with the file's own evaluation (`evaluate_batch`: "
          "polish, law certificates) and the plant, from random states of the box and of boxes a half and a "
          "third of it. *Converges*: ||x_K|| <= 1e-3 max(||x_0||, 1), or x_K in the certified region (from "
-         "which convergence is certified), within K samples (K = 600 for AFTI-16, 300 otherwise). Shares and decays are measured; the regions and rates are certified "
+         "which convergence is certified), within K samples (K = 400 for AFTI-16, 300 otherwise). Shares and decays are measured; the regions and rates are certified "
          "(`docs/closed-loop.md`).", "",
          "| problem | status | methods | certified rate (slowest member) | ultimate bound | converging / in region (box, half, third) | in region but not converging | slowest simulated decay in the region | build / certify time |",
          "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if not r["built"]:
-            L.append(f"| {r['name']} | not built | - | - | - | - | - | - | - |")
+            what = "not certified (state constraints)" if r.get("state_constrained") else "not built"
+            L.append(f"| {r['name']} | {what} | - | - | - | - | - | - | {r.get('t_cert', 0):.1f} s |")
             continue
         shares = ", ".join(f"{inr}/{conv}" for _, conv, inr, _, _ in r["shares"])
         wrong = sum(w for _, _, _, w, _ in r["shares"])
@@ -161,24 +195,19 @@ def _write(rows, samples, seconds):
                  f"{r['t_build']:.0f} s / {r['t_cert']:.1f} s |")
     L += ["", "*converging / in region*: of the sampled states from which the simulated deployed loop converges, "
           "how many the certified region holds (the region's share of the loop's sampled basin). *slowest "
-          "simulated decay*: max over samples k of ((V_N(x_k) - b)/V_N(x_0))^(1/2k) over up to 40 trajectories "
-          "from states of the value-function region (third box), b the ultimate bound; it may not exceed the "
+          "simulated decay*: max over samples k of ((V_N(x_k) - b)/(C V_N(x_0)))^(1/2k) over up to 40 trajectories "
+          "from random states of the value-function region, b the ultimate bound; it may not exceed the "
           "certified rate (the value-function member's rate; for a global LMI certificate the rate is of "
           "||x||_P and no value-function decay is measured).", "", "## Reasons and notes", ""]
     for r in rows:
-        if not r["built"]:
-            L.append(f"- {r['name']}: {r['reason']}")
-            continue
-        extra = []
-        if r.get("reason"):
-            extra.append(r["reason"])
-        extra += list(r["notes"])
+        extra = [r["reason"]] if r.get("reason") else list(r.get("notes", []))
         if "exact_value_share" in r:
             extra.append(f"exact MPC loop (eps = 0, state constraints, recursively feasible): its value-function "
-                         f"region holds {100 * r['exact_value_share']:.1f} % of the third box's sampled states")
+                         f"region, rate {r['exact_rate']:.6g}, holds {100 * r['exact_value_share']:.1f} % of the "
+                         f"third box's sampled states")
         if "exact_value_reason" in r:
             extra.append(f"exact MPC loop: {r['exact_value_reason']}")
-        if any(b for *_, b in r["shares"]):
+        if any(b for *_, b in r.get("shares", [])):
             extra.append("some simulated moves had no certified bound within tol (uncertified samples)")
         if extra:
             L.append(f"- {r['name']}: " + "; ".join(extra))
@@ -196,17 +225,28 @@ def _write(rows, samples, seconds):
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--suite", default=str(ROOT / "examples" / "suite"))
-    ap.add_argument("--samples", type=int, default=50)
+    ap.add_argument("--samples", type=int, default=40)
+    ap.add_argument("--problems", help="comma-separated names to (re)measure; the others are kept from "
+                                       "reports/closed_loop.json (default: all)")
+    ap.add_argument("--render", action="store_true", help="only rewrite the markdown from the JSON")
     args = ap.parse_args()
-    rng = np.random.default_rng(0)
-    t0 = time.perf_counter()
-    rows = []
-    for name, problem, lo, hi in _problems(args.suite):
-        print(f"{name} ...", flush=True)
-        rows.append(_row(name, problem, lo, hi, args.samples, rng))
-        r = rows[-1]
-        print(f"  {r.get('status')} {r.get('shares')} decay {r.get('decay')} rate {r.get('rate')}", flush=True)
-    _write(rows, args.samples, time.perf_counter() - t0)
+    data = json.loads(DATA.read_text()) if DATA.exists() else {"rows": {}, "seconds": {}}
+    if not args.render:
+        wanted = None if args.problems is None else set(args.problems.split(","))
+        for name, problem, lo, hi in _problems(args.suite):
+            if wanted is not None and name not in wanted:
+                continue
+            print(f"{name} ...", flush=True)
+            t0 = time.perf_counter()
+            row = _row(name, problem, lo, hi, args.samples, np.random.default_rng(0))
+            data["rows"][name] = row
+            data["seconds"][name] = time.perf_counter() - t0
+            print(f"  {row.get('status')} {row.get('shares')} decay {row.get('decay')} rate {row.get('rate')}",
+                  flush=True)
+            DATA.write_text(json.dumps(data, indent=1, default=float))
+    order = [name for name, *_ in _problems(args.suite)]
+    rows = [data["rows"][n] for n in order if n in data["rows"]]
+    _write(rows, args.samples, sum(data["seconds"].values()))
     print(f"wrote {OUT}")
 
 

@@ -251,9 +251,50 @@ def _work(net, K, schedule_result, problem_sizes):
 
 
 _MEASURE_CAP = 4096  # layers run on the samples to measure a network without a certificate
+_MEASURE_STATES = 400  # sampled states on which each schedule is measured (the chosen one: on all)
 
 
-def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say):
+def _measure_schedule(net, mpc, tol, box_lo, box_hi, X, U_star, cache, sched, sizes):
+    """``(row, built, res, err)``: the network ``sched`` polishes, its cap measured on ``X``.
+
+    The cap is twice the most layers a certified state of ``X`` needed
+    (within [32, ``_MEASURE_CAP``]).  One run at ``_MEASURE_CAP`` gives it;
+    a state's evaluation up to layer ``cap - 1`` does not depend on the
+    depth, so only the states that reached ``cap`` are run again with it.
+    """
+    from .fasteval import evaluate_batch
+
+    p = net.n_units
+    K = np.zeros((p, p))
+    probe = BuiltNetwork(net=net, gain=K, depth=_MEASURE_CAP, tol=float(tol), region_lo=box_lo,
+                         region_hi=box_hi, claim="measured", problem=mpc, polish=sched, cache=cache)
+    res = evaluate_batch(probe, X)
+    ok = res.bound <= tol
+    cap = int(min(_MEASURE_CAP, max(32, 2 * int(res.layers[ok].max(initial=0)))))
+    cand = replace(probe, depth=cap)
+    redo = np.flatnonzero(res.layers >= cap)
+    if redo.size:
+        again = evaluate_batch(cand, X[redo])
+        fields = {k: np.array(getattr(res, k)) for k in ("U", "layers", "bound", "inside", "polished", "solves")}
+        for k in fields:
+            fields[k][redo] = getattr(again, k)
+        res = replace(res, **fields)
+    err = np.abs(res.U - U_star).max(axis=1)
+    row = {"scaling": net.scaling, "gain": "0", "certified": False, "claim": "measured",
+           "rate": None, "lower_bound": None, "depth": cap, "layer_cost": _layer_cost(p, K),
+           "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps",
+           "cached_sets": 0 if cand.cache is None else cand.cache.n_sets,
+           "measured_states": int(X.shape[0]),
+           "layers_mean": float(res.layers.mean()), "layers_max": int(res.layers.max()),
+           "solves_mean": float(res.solves.mean()), "polished": float(res.polished.mean()),
+           "work": _work(net, K, res, sizes),
+           "unsound": int(np.count_nonzero(err > res.bound)),
+           "uncertified": int(np.count_nonzero(~(res.bound <= tol))), "error_max": float(err.max())}
+    return row, cand, res, err
+
+
+def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say,
+                    scheduler=None):
     """A network without a convergence certificate: every evaluation is certified at run time.
 
     No slope-class certificate can exist here (``obs``: docs/design-notes.md §2).
@@ -263,8 +304,14 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
     its duality gap.  The cap on the layers is measured: twice the most
     layers a sampled state needed to be certified (at least 32, at most
     ``_MEASURE_CAP``); it is labelled as measured, not certified.
+
+    Each schedule is measured on the first ``_MEASURE_STATES`` samples
+    (independent runs: on a Dask cluster with ``scheduler``); the chosen one
+    then runs on every sample, which gives its cap and the check.  No state
+    is solved per box vertex: with no a priori bound to certify over the
+    box, its vertices are states like any other (and run to the cap where
+    the state bounds bind at a corner), so the samples are random states.
     """
-    from .fasteval import evaluate_batch
     from .network import unroll
     from .polish import ActiveSetCache, unit_pattern
 
@@ -272,44 +319,35 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
     net = net.with_scale(net.scale, "lambda_max-normalised (no certificate exists)")
     p = net.n_units
     K = np.zeros((p, p))
-    rows, caches, best = [], {}, None
-    for sched in SCHEDULES:
-        if Xc.shape[0] and sched.first not in caches:
-            Vg = unroll(net, Xc, depth=sched.first, gain=K).V
-            caches[sched.first] = ActiveSetCache.from_samples(net, unit_pattern(Vg, *net.thresholds(Xc)),
-                                                              optimal)
-        say(f"build: no certificate can exist; measuring the polish schedule {sched}")
-        probe = BuiltNetwork(net=net, gain=K, depth=_MEASURE_CAP, tol=float(tol), region_lo=box_lo,
-                             region_hi=box_hi, claim="measured", problem=mpc, polish=sched,
-                             cache=caches.get(sched.first))
-        res = evaluate_batch(probe, X)
-        ok = res.bound <= tol
-        cap = int(min(_MEASURE_CAP, max(32, 2 * int(res.layers[ok].max(initial=0)))))
-        cand = replace(probe, depth=cap)
-        res = evaluate_batch(cand, X)
-        err = np.abs(res.U - U_star).max(axis=1)
-        row = {"scaling": net.scaling, "gain": "0", "certified": False, "claim": "measured",
-               "rate": None, "lower_bound": None, "depth": cap, "layer_cost": _layer_cost(p, K),
-               "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps",
-               "cached_sets": 0 if cand.cache is None else cand.cache.n_sets,
-               "layers_mean": float(res.layers.mean()), "layers_max": int(res.layers.max()),
-               "solves_mean": float(res.solves.mean()), "polished": float(res.polished.mean()),
-               "work": _work(net, K, res, (p, qp.nu, qp.n)),
-               "unsound": int(np.count_nonzero(err > res.bound)),
-               "uncertified": int(np.count_nonzero(~(res.bound <= tol))), "error_max": float(err.max())}
-        rows.append(row)
-        key = (row["unsound"], row["uncertified"], row["work"])
-        if best is None or key < best[0]:
-            best = (key, row, cand, res, err)
-    _, row, built, res, err = best
+    sizes = (p, qp.nu, qp.n)
+    caches = {}
+    for first in sorted({sched.first for sched in SCHEDULES}):
+        if Xc.shape[0]:
+            Vg = unroll(net, Xc, depth=first, gain=K).V
+            caches[first] = ActiveSetCache.from_samples(net, unit_pattern(Vg, *net.thresholds(Xc)), optimal)
+    few = np.arange(min(X.shape[0], _MEASURE_STATES))
+    say(f"build: no certificate can exist; measuring {len(SCHEDULES)} polish schedules on {few.size} "
+        f"sampled states" + (f" (Dask scheduler {scheduler})" if scheduler else ""))
+    jobs = [(net, mpc, tol, box_lo, box_hi, X[few], U_star[few], caches.get(sched.first), sched, sizes)
+            for sched in SCHEDULES]
+    measured = _run_jobs(_measure_schedule, jobs, scheduler)
+    rows = [m[0] for m in measured]
+    best = min(range(len(rows)), key=lambda i: (rows[i]["unsound"], rows[i]["uncertified"], rows[i]["work"]))
+    sched = SCHEDULES[best]
+    if few.size == X.shape[0]:
+        row, built, res, err = measured[best]
+    else:
+        say(f"build: the schedule {sched} on all {X.shape[0]} sampled states (its cap and the check)")
+        row, built, res, err = _measure_schedule(net, mpc, tol, box_lo, box_hi, X, U_star,
+                                                 caches.get(sched.first), sched, sizes)
     if row["unsound"]:
         raise NotCertifiable(f"internal check failed: {row['unsound']} sampled states have an error above "
                              f"their reported bound; refusing to build")
     share = row["uncertified"] / X.shape[0]
     why = (f"no slope-class certificate can exist ({obs.reason.split(':')[0]}); the schedule with the "
-           f"fewest uncertified sampled states ({row['uncertified']}), then the least work; the cap of "
-           f"{row['depth']} layers is measured on the samples (twice the most a certified state needed, "
-           f"within [32, {_MEASURE_CAP}])")
+           f"fewest uncertified states ({rows[best]['uncertified']} of {few.size} measured), then the least "
+           f"work; the cap of {row['depth']} layers is measured on the {X.shape[0]} samples (twice the "
+           f"most a certified state needed, within [32, {_MEASURE_CAP}])")
     built = replace(built, provenance={"built_by": "lurie-cert build", "chosen": row, "claim": "measured",
                                        "samples": int(X.shape[0]), "cache_samples": int(Xc.shape[0]),
                                        "obstruction": obs.reason})
@@ -322,6 +360,27 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
               f"time (duality gap of the polished point) or counted as uncertified; the depth is a cap "
               f"measured on {X.shape[0]} sampled states, not a bound")
     return BuildResult(built, {**row, "why": why}, tuple(rows), check, status="measured", reason=reason)
+
+
+def _run_jobs(fn, jobs, scheduler):
+    """``[fn(*job) for job in jobs]``, in this process or, with ``scheduler``, on a Dask cluster.
+
+    ``scheduler`` is a Dask scheduler's address (``tcp://host:8786``) or
+    ``"local"`` for a local cluster of this machine's cores; Dask is an
+    optional dependency (``pip install lurie-cert[dask]``).
+    """
+    if not scheduler:
+        return [fn(*job) for job in jobs]
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise InputError("a Dask scheduler was given but dask[distributed] is not installed "
+                         "(pip install 'lurie-cert[dask]')") from None
+    if scheduler == "local":
+        with LocalCluster(processes=True, threads_per_worker=1) as cluster, Client(cluster) as client:
+            return client.gather(client.map(fn, *zip(*jobs), pure=False))
+    with Client(scheduler) as client:
+        return client.gather(client.map(fn, *zip(*jobs), pure=False))
 
 
 def soft_violation_bound(problem, weight, box_lo, box_hi) -> tuple[float, dict]:
@@ -361,7 +420,7 @@ def soft_violation_bound(problem, weight, box_lo, box_hi) -> tuple[float, dict]:
 
 def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling="auto",
                   structure="full", check_samples=2000, cache_samples=None, seed=0,
-                  soft=None, progress=None) -> BuildResult:
+                  soft=None, scheduler=None, progress=None) -> BuildResult:
     """Build a network with a certified depth and the cheapest measured work; raise if it cannot.
 
     Parameters
@@ -390,6 +449,11 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
         cache (:class:`lurie_cert.polish.ActiveSetCache`; default
         ``5 * check_samples``, 0 for no cache).  The work is measured on the
         check states, which the cache has not seen.
+    scheduler : str, optional
+        Where a network without a convergence certificate (state
+        constraints) measures its polish schedules: a Dask scheduler's
+        address, or ``"local"`` for a local Dask cluster (``dask`` extra);
+        default: in this process.
     progress : callable, optional
         Called with one-line strings (the CLI prints them on stderr).
 
@@ -430,16 +494,19 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     qp = as_qp(problem)
     mpc = problem if isinstance(problem, MPCProblem) else None
     rng = np.random.default_rng(seed)
-    X = np.vstack([box_vertices(box_lo, box_hi), rng.uniform(box_lo, box_hi, size=(int(check_samples), box_lo.size))])
+    X = rng.uniform(box_lo, box_hi, size=(int(check_samples), box_lo.size))
+    if obs is None:  # the a priori bound is certified over the box: its vertices are checked too
+        X = np.vstack([box_vertices(box_lo, box_hi), X])
     n_cache = 5 * int(check_samples) if cache_samples is None else int(cache_samples)
     Xc = rng.uniform(box_lo, box_hi, size=(n_cache, box_lo.size))
     say(f"build: exact MPC at {X.shape[0] + n_cache} sampled states")
     U_star = np.asarray(solve_exact(qp, X, raise_infeasible=True).u)[:, : qp.m]
     Vc = fixed_point(probe, Xc)[0] if n_cache else None
     optimal = unit_pattern(Vc, *probe.thresholds(Xc)) if n_cache else None
-    vertices = box_vertices(box_lo, box_hi)
     if obs is not None:
-        return _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say)
+        return _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say,
+                               scheduler=scheduler)
+    vertices = box_vertices(box_lo, box_hi)
     rows, ok_rows, bases = [], [], []
     for label, net in _candidates(qp, formulation, scaling, structure):
         D = np.asarray(net.D)

@@ -32,6 +32,10 @@ def register(sub):
                    help="random states of the box for the measured work and the check (default: 2000)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the samples (default: 0)")
     add_soft(p)
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="measure the polish schedules of a network without a convergence certificate "
+                        "(state constraints) on a Dask cluster: its scheduler's address, or 'local' for "
+                        "a local cluster (needs the 'dask' extra; default: in this process)")
     p.add_argument("--sign", metavar="KEY.pem", help="sign the file with this Ed25519 private key "
                                                      "(needs the 'sign' extra; default: unsigned)")
     add_json(p)
@@ -49,7 +53,7 @@ def run(args):
     lo, hi = parse_box(args.state_box, problem.n)
     res = build_network(problem, tol=args.tol, box_lo=lo, box_hi=hi, structure=args.structure,
                         scaling=args.scaling, check_samples=args.samples, seed=args.seed,
-                        soft=args.soft, progress=progress_printer())
+                        soft=args.soft, scheduler=args.scheduler, progress=progress_printer())
     save_network(args.out, res.built, sign_key=args.sign)
     data = {**res.to_json(), **_certificate_fields(res.built), "out": args.out, "signed": bool(args.sign)}
     return Outcome(0, data, res.summary() + f"\n  written to {args.out}" + (" (signed)" if args.sign else ""))

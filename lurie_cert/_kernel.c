@@ -264,11 +264,23 @@ LC_INLINE void SUF(lc_run)(const lc_dims *d, const lc_weights *w, const int p, c
             s[i] = v[i] - c;
         }
         if (d->kzero) {
-            for (int k = 0; k < p; k++) {
-                vr acc = s[0] * B1[k];
-                for (int i = 1; i < p; i++) acc += s[i] * B1[i * p + k];
-                vn[k] = acc + z[k];
+            /* only the units beyond a threshold in some lane contribute (s_i = 0 elsewhere):
+             * the rows of B1 of those units, added in the order of i as the dense sum does
+             * (a skipped term is an exact zero), so the rounding is the dense sum's */
+            int act[p], na = 0;
+            for (int i = 0; i < p; i++) {
+                int nz = 0;
+                for (int l = 0; l < LW; l++) nz |= (s[i][l] != 0);
+                if (nz) act[na++] = i;
             }
+            const vr vz = {0};
+            for (int k = 0; k < p; k++) vn[k] = vz;
+            for (int a = 0; a < na; a++) {
+                const vr si = s[act[a]];
+                const REAL *Bi = B1 + (size_t)act[a] * p;
+                for (int k = 0; k < p; k++) vn[k] += si * Bi[k];
+            }
+            for (int k = 0; k < p; k++) vn[k] += z[k];
         } else {
             for (int k = 0; k < p; k++) {
                 vr a = v[0] * A1[k], b = s[0] * B1[k];

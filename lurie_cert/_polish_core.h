@@ -365,6 +365,89 @@ static double lc_certify_kkt(const lc_dims *d, const lc_weights *w, const double
 }
 
 
+/* Units whose pivot in the Cholesky factor of (I - D)_AA falls below this share of their
+ * diagonal are dependent on the active units before them (in index order) and are left out. */
+#define LC_DEPENDENT 1e-10
+
+/* The single-pivot active-set search of a network without a convergence certificate, as
+ * Polisher._pivot_search: from the pattern pat, up to psteps solves; each solves the units
+ * of pat that are independent of those before them, then moves the one unit of largest
+ * violation (an active unit of the wrong sign leaves, an inactive one beyond a threshold
+ * enters); with no violation the point is certified (lc_certify).  A pattern met before
+ * ends the search.  L: p x p work space.  Returns 1 with ufirst, *bound when certified. */
+static int lc_pivot(const lc_dims *d, const lc_weights *w, const double *x, const double *zeta,
+                    const double *lo, const double *hi, int8_t *pat, double *L, double *ufirst,
+                    double *bound, int32_t *solves)
+{
+    const int p = d->p;
+    int A[p];
+    double sig[p], t[p], y[p], uf[d->m > 0 ? d->m : 1];
+    uint64_t seen[d->psteps > 0 ? d->psteps : 1];
+    for (int step = 0; step < d->psteps; step++) {
+        (*solves)++;
+        int k = 0;
+        for (int i = 0; i < p; i++) {   /* Cholesky, row by row, of the independent active units */
+            sig[i] = 0;
+            if (!pat[i]) continue;
+            double s = w->M[(size_t)i * p + i];
+            for (int b = 0; b < k; b++) {
+                double r = w->M[(size_t)i * p + A[b]];
+                for (int c = 0; c < b; c++) r -= L[(size_t)k * p + c] * L[(size_t)b * p + c];
+                r /= L[(size_t)b * p + b];
+                L[(size_t)k * p + b] = r;
+                s -= r * r;
+            }
+            if (!(s > LC_DEPENDENT * w->M[(size_t)i * p + i])) { pat[i] = 0; continue; }
+            L[(size_t)k * p + k] = sqrt(s);
+            double ti = pat[i] > 0 ? hi[i] : lo[i];
+            if (w->var[i] < 0)   /* general unit: threshold moved inward, as in Polisher.solve */
+                ti -= (pat[i] > 0 ? 1.0 : -1.0) * 16 * d->gamma * (1.0 + fabs(ti) + fabs(zeta[i]));
+            t[k] = zeta[i] - ti;
+            A[k++] = i;
+        }
+        for (int a = 0; a < k; a++) {          /* L y = t */
+            double s = t[a];
+            for (int c = 0; c < a; c++) s -= L[(size_t)a * p + c] * y[c];
+            y[a] = s / L[(size_t)a * p + a];
+        }
+        for (int a = k - 1; a >= 0; a--) {     /* L' sig_A = y */
+            double s = y[a];
+            for (int c = a + 1; c < k; c++) s -= L[(size_t)c * p + a] * sig[A[c]];
+            sig[A[a]] = s / L[(size_t)a * p + a];
+        }
+        double worst = 0, vworst = 0;
+        int jw = -1;
+        for (int i = 0; i < p; i++) {          /* the largest violation, first on ties */
+            double viol;
+            double vn = zeta[i];
+            if (pat[i]) {
+                viol = pat[i] > 0 ? -sig[i] : sig[i];
+            } else {
+                for (int a = 0; a < k; a++) vn += w->D[(size_t)i * p + A[a]] * sig[A[a]];
+                const double up = vn - hi[i], dn = lo[i] - vn;
+                viol = up > dn ? up : dn;
+            }
+            if (viol > worst) { worst = viol; jw = i; vworst = vn; }
+        }
+        if (jw < 0) {
+            const double b = lc_certify(d, w, x, sig, pat, lo, hi, uf);
+            if (b <= d->tol) {
+                for (int q = 0; q < d->m; q++) ufirst[q] = uf[q];
+                *bound = b;
+                return 1;
+            }
+            return 0;
+        }
+        pat[jw] = pat[jw] ? 0 : (vworst > hi[jw] ? 1 : -1);
+        uint64_t h = 14695981039346656037ULL;   /* FNV-1a of the pattern */
+        for (int i = 0; i < p; i++) h = (h ^ (uint8_t)pat[i]) * 1099511628211ULL;
+        for (int q = 0; q < step; q++)
+            if (seen[q] == h) return 0;
+        seen[step] = h;
+    }
+    return 0;
+}
+
 /* Verified polish from iterate v (double), as Polisher.polish(singular="fail"):
  * returns 1 and writes ufirst, *bound when a point within tol is certified. */
 static int lc_polish(const lc_dims *d, const lc_weights *w, const double *x, const double *zeta,
@@ -389,6 +472,8 @@ static int lc_polish(const lc_dims *d, const lc_weights *w, const double *x, con
             return 1;
         }
     }
+    if (!d->certified)   /* state constraints: the single-pivot search */
+        return d->psteps ? lc_pivot(d, w, x, zeta, lo, hi, pat, L, ufirst, bound, solves) : 0;
     for (int step = 0; step < d->psteps; step++) {
         int k = 0;
         for (int i = 0; i < p; i++) {

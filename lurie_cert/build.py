@@ -22,6 +22,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -32,7 +33,8 @@ from .errors import InputError, NotCertifiable
 from .netfile import BuiltNetwork, PolishSchedule
 from .network import FORMULATIONS, SCALINGS, implicit_network, obstruction
 
-__all__ = ["build_network", "synthesize_network", "BuildResult", "NetworkSynthesis", "SCHEDULES", "STRUCTURES"]
+__all__ = ["build_network", "synthesize_network", "BuildResult", "NetworkSynthesis", "SCHEDULES",
+           "MEASURED_SCHEDULES", "STRUCTURES"]
 
 STRUCTURES = ("full", "diagonal", "scalar")  # the gains ``structure=`` allows
 
@@ -41,6 +43,14 @@ STRUCTURES = ("full", "diagonal", "scalar")  # the gains ``structure=`` allows
 SCHEDULES = (PolishSchedule(1, 1, 8), PolishSchedule(1, 1, 4), PolishSchedule(2, 1, 8),
              PolishSchedule(4, 1, 8), PolishSchedule(8, 2, 8), PolishSchedule(16, 4, 8))
 _SIMD = 4  # a layer runs over SIMD lanes of states; the polish is scalar
+# Schedules tried for a network without a convergence certificate, each with and without the
+# active-set cache: its single-pivot search moves one unit per solve, so it needs more steps,
+# and predicts a nearly right set from fewer layers.
+MEASURED_SCHEDULES = (PolishSchedule(1, 1, 16), PolishSchedule(1, 1, 32), PolishSchedule(2, 1, 16),
+                      PolishSchedule(4, 1, 16), PolishSchedule(4, 4, 16), PolishSchedule(8, 4, 16),
+                      PolishSchedule(16, 4, 16))
+_TIMING_REPEATS = 3
+_NO_CACHE_MARGIN = 1.1  # a network without a cache is kept unless one with a cache is this much faster
 
 
 _SCALING_NAMES = {"none": "none", "jacobi": "jacobi", "auto": "min-condition (geometric)"}
@@ -279,12 +289,21 @@ def _measure_schedule(net, mpc, tol, box_lo, box_hi, X, U_star, cache, sched, si
         for k in fields:
             fields[k][redo] = getattr(again, k)
         res = replace(res, **fields)
+    # CPU time per certified state, one thread, the least of a few runs (other jobs on the cores
+    # only add time); the uncertified states, which run to the cap, are counted apart
+    good = X[res.bound <= tol]
+    cpu = np.inf
+    for _ in range(_TIMING_REPEATS if good.shape[0] else 0):
+        t0 = time.process_time()
+        evaluate_batch(cand, good, threads=1)
+        cpu = min(cpu, time.process_time() - t0)
     err = np.abs(res.U - U_star).max(axis=1)
     row = {"scaling": net.scaling, "gain": "0", "certified": False, "claim": "measured",
            "rate": None, "lower_bound": None, "depth": cap, "layer_cost": _layer_cost(p, K),
-           "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps",
+           "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps"
+                       + ("" if cache is not None else ", no cache"),
            "cached_sets": 0 if cand.cache is None else cand.cache.n_sets,
-           "measured_states": int(X.shape[0]),
+           "measured_states": int(X.shape[0]), "cpu_us_per_state": 1e6 * cpu / max(1, good.shape[0]),
            "layers_mean": float(res.layers.mean()), "layers_max": int(res.layers.max()),
            "solves_mean": float(res.solves.mean()), "polished": float(res.polished.mean()),
            "work": _work(net, K, res, sizes),
@@ -326,27 +345,38 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
             Vg = unroll(net, Xc, depth=first, gain=K).V
             caches[first] = ActiveSetCache.from_samples(net, unit_pattern(Vg, *net.thresholds(Xc)), optimal)
     few = np.arange(min(X.shape[0], _MEASURE_STATES))
-    say(f"build: no certificate can exist; measuring {len(SCHEDULES)} polish schedules on {few.size} "
+    trials = [(sched, caches.get(sched.first)) for sched in MEASURED_SCHEDULES]
+    trials += [(sched, None) for sched in MEASURED_SCHEDULES if caches.get(sched.first) is not None]
+    say(f"build: no certificate can exist; measuring {len(trials)} polish schedules on {few.size} "
         f"sampled states" + (f" (Dask scheduler {scheduler})" if scheduler else ""))
-    jobs = [(net, mpc, tol, box_lo, box_hi, X[few], U_star[few], caches.get(sched.first), sched, sizes)
-            for sched in SCHEDULES]
+    jobs = [(net, mpc, tol, box_lo, box_hi, X[few], U_star[few], cache, sched, sizes) for sched, cache in trials]
     measured = _run_jobs(_measure_schedule, jobs, scheduler)
     rows = [m[0] for m in measured]
-    best = min(range(len(rows)), key=lambda i: (rows[i]["unsound"], rows[i]["uncertified"], rows[i]["work"]))
-    sched = SCHEDULES[best]
+    # the fewest uncertified states, then the least measured CPU time (the cost model's solves do not
+    # price a single pivot or a cached law); no cache unless one is clearly faster (it costs a
+    # derivation of its laws on every load)
+    least = min(r["uncertified"] for r in rows if r["unsound"] == 0) if any(r["unsound"] == 0 for r in rows) \
+        else min(r["uncertified"] for r in rows)
+    slack = max(1, int(0.0025 * few.size))  # a state or two apart is sampling noise, not coverage
+    fit = [i for i, r in enumerate(rows) if r["unsound"] == 0 and r["uncertified"] <= least + slack] \
+        or list(range(len(rows)))
+    fastest = min(rows[i]["cpu_us_per_state"] for i in fit)
+    plain = [i for i in fit if trials[i][1] is None and rows[i]["cpu_us_per_state"] <= _NO_CACHE_MARGIN * fastest]
+    best = min(plain or fit, key=lambda i: rows[i]["cpu_us_per_state"])
+    sched, cache = trials[best]
     if few.size == X.shape[0]:
         row, built, res, err = measured[best]
     else:
-        say(f"build: the schedule {sched} on all {X.shape[0]} sampled states (its cap and the check)")
-        row, built, res, err = _measure_schedule(net, mpc, tol, box_lo, box_hi, X, U_star,
-                                                 caches.get(sched.first), sched, sizes)
+        say(f"build: the schedule {rows[best]['schedule']} on all {X.shape[0]} sampled states (its cap and "
+            f"the check)")
+        row, built, res, err = _measure_schedule(net, mpc, tol, box_lo, box_hi, X, U_star, cache, sched, sizes)
     if row["unsound"]:
         raise NotCertifiable(f"internal check failed: {row['unsound']} sampled states have an error above "
                              f"their reported bound; refusing to build")
     share = row["uncertified"] / X.shape[0]
     why = (f"no slope-class certificate can exist ({obs.reason.split(':')[0]}); the schedule with the "
-           f"fewest uncertified states ({rows[best]['uncertified']} of {few.size} measured), then the least "
-           f"work; the cap of {row['depth']} layers is measured on the {X.shape[0]} samples (twice the "
+           f"fewest uncertified states (within {slack}: {rows[best]['uncertified']} of {few.size} measured), then the least "
+           f"measured CPU time per state (without the cache unless one is {_NO_CACHE_MARGIN:g}x faster); the cap of {row['depth']} layers is measured on the {X.shape[0]} samples (twice the "
            f"most a certified state needed, within [32, {_MEASURE_CAP}])")
     built = replace(built, provenance={"built_by": "lurie-cert build", "chosen": row, "claim": "measured",
                                        "samples": int(X.shape[0]), "cache_samples": int(Xc.shape[0]),
@@ -447,7 +477,8 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     cache_samples : int, optional
         Other random states whose optimal active sets fill the active-set
         cache (:class:`lurie_cert.polish.ActiveSetCache`; default
-        ``5 * check_samples``, 0 for no cache).  The work is measured on the
+        ``5 * check_samples``, ``check_samples`` for a network without a
+        convergence certificate; 0 for no cache).  The work is measured on the
         check states, which the cache has not seen.
     scheduler : str, optional
         Where a network without a convergence certificate (state
@@ -497,7 +528,9 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     X = rng.uniform(box_lo, box_hi, size=(int(check_samples), box_lo.size))
     if obs is None:  # the a priori bound is certified over the box: its vertices are checked too
         X = np.vstack([box_vertices(box_lo, box_hi), X])
-    n_cache = 5 * int(check_samples) if cache_samples is None else int(cache_samples)
+    # without a convergence certificate the single-pivot search finds most sets without the
+    # cache, which is then worth fewer exact solves at build time
+    n_cache = (5 if obs is None else 1) * int(check_samples) if cache_samples is None else int(cache_samples)
     Xc = rng.uniform(box_lo, box_hi, size=(n_cache, box_lo.size))
     say(f"build: exact MPC at {X.shape[0] + n_cache} sampled states")
     U_star = np.asarray(solve_exact(qp, X, raise_infeasible=True).u)[:, : qp.m]

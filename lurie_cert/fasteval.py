@@ -523,7 +523,8 @@ def _numpy_chunk(built, const, X, inside, tol, early_exit, dtype, steps):
             if due.any():
                 di = idx[due]
                 last[di] = pat[due]
-                r = pol.polish(X[di], Vn[due].astype(np.float64), steps=steps, tol=tol, singular="fail")
+                r = pol.polish(X[di], Vn[due].astype(np.float64), steps=steps, tol=tol, singular="fail",
+                               search="pdas" if certified else "pivot")
                 solves[di] += r.steps.astype(np.int32)
                 ok = r.bound <= tol
                 if ok.any():

@@ -35,10 +35,15 @@ from . import _qp
 from ._util import check_choice, jsonable
 
 __all__ = ["Polisher", "PolishResult", "ActiveSetCache", "unit_pattern", "pack_patterns", "law_certificate",
-           "law_certificates", "SINGULAR"]
+           "law_certificates", "SINGULAR", "SEARCHES"]
 
 # ``singular=``: dependent active rows solved by least squares, or the state marked wrong
 SINGULAR = ("lstsq", "fail")
+# ``search=``: primal-dual active-set (Newton) steps, or single pivots (see Polisher.polish)
+SEARCHES = ("pdas", "pivot")
+# a unit whose pivot in the Cholesky factor of (I - D)_AA falls below this share of its
+# diagonal depends on the active units before it (the kernel's LC_DEPENDENT)
+_DEPENDENT = 1e-10
 
 
 def _forward(L, R):
@@ -828,15 +833,74 @@ class Polisher:
         wrong |= np.any(((pattern > 0) & (sigma < 0)) | ((pattern < 0) & (sigma > 0)), axis=1)
         return sigma, wrong, zeta, lo, hi
 
-    def polish(self, X, V, *, steps=3, tol=np.inf, singular="lstsq") -> PolishResult:
+    def _pivot_search(self, x, zeta, lo, hi, pat, steps, tol) -> tuple:
+        """The single-pivot search from ``pat`` at one state: ``(U, bound, σ, solves)`` or ``bound = inf``.
+
+        Each of up to ``steps`` solves takes the units of ``pat`` that are
+        linearly independent of those before them (in index order: a unit
+        whose Cholesky pivot in ``(I - D)_AA`` falls below ``_DEPENDENT``
+        of its diagonal leaves the set), solves for ``σ_A`` as
+        :meth:`solve` does, and moves the one unit of largest violation:
+        an active unit whose ``σ`` has the wrong sign leaves, an inactive
+        one whose ``v = D σ + ζ`` is beyond a threshold enters.  With no
+        violation the point is certified (:meth:`certify`), and the search
+        ends either way; it ends too at a pattern met before.  One unit per
+        step, unlike the Newton step of the ``"pdas"`` search, which moves
+        every violated unit at once and, with more units than variables
+        (state constraints: many dependent sets), jumps among sets that
+        never settle.  The kernel's ``lc_pivot`` runs the same steps.
+        """
+        from scipy.linalg import solve_triangular
+
+        M, D, p = self.M, np.asarray(self.net.D), pat.size
+        seen = []
+        for step in range(steps):
+            L = np.zeros((p, p))
+            A, t = [], []
+            for i in np.flatnonzero(pat):
+                k = len(A)
+                r = solve_triangular(L[:k, :k], M[i, A], lower=True) if k else np.zeros(0)
+                piv = M[i, i] - r @ r
+                if not piv > _DEPENDENT * M[i, i]:
+                    pat[i] = 0
+                    continue
+                L[k, :k], L[k, k] = r, np.sqrt(piv)
+                ti = hi[i] if pat[i] > 0 else lo[i]
+                if self.var[i] < 0:  # general unit: threshold moved inward, as in solve
+                    ti -= np.sign(pat[i]) * 16 * self.gamma * (1.0 + abs(ti) + abs(zeta[i]))
+                t.append(zeta[i] - ti)
+                A.append(i)
+            sig = np.zeros(p)
+            k = len(A)
+            if k:
+                y = solve_triangular(L[:k, :k], np.array(t), lower=True)
+                sig[A] = solve_triangular(L[:k, :k].T, y, lower=False)
+            vn = zeta + D[:, A] @ sig[A]
+            with np.errstate(invalid="ignore"):
+                viol = np.where(pat > 0, -sig, np.where(pat < 0, sig, np.maximum(vn - hi, lo - vn)))
+            j = int(np.argmax(np.where(np.isnan(viol), -np.inf, viol)))
+            if not viol[j] > 0:
+                Ub, b = self.certify(x[None], sig[None], pattern=pat[None], tol=tol)
+                return Ub[0], float(b[0]), sig, step + 1  # Ub: the point even where b is inf
+            pat[j] = 0 if pat[j] else (1 if vn[j] > hi[j] else -1)
+            key = pat.tobytes()
+            if key in seen:
+                return None, np.inf, sig, step + 1
+            seen.append(key)
+        return None, np.inf, np.zeros(p), steps
+
+    def polish(self, X, V, *, steps=3, tol=np.inf, singular="lstsq", search="pdas") -> PolishResult:
         """Polish each state from its iterate ``V``; up to ``steps`` active-set solves.
 
         A state stops at the first certified point with bound ``<= tol``
         (with ``tol=0``, it runs until the active set stops moving, keeping
         the best point).  Returns a :class:`PolishResult`; states never
-        certified keep ``bound = inf``.
+        certified keep ``bound = inf``.  ``search="pivot"`` moves one unit
+        per solve (:meth:`_pivot_search`; networks without a convergence
+        certificate, whose many dependent sets defeat the Newton steps).
         """
         check_choice(singular, SINGULAR, "singular")
+        check_choice(search, SEARCHES, "search")
         net = self.net
         X = np.atleast_2d(X)
         lo, hi = net.thresholds(X)
@@ -869,6 +933,14 @@ class Polisher:
                 Ub, b = self.certify(X[fi], sig_c[fi], pattern=np.sign(sig_c[fi]).astype(np.int8), tol=tol)
                 Uout[fi], bound[fi], sig_out[fi] = Ub, b, sig_c[fi]
                 todo = np.setdiff1d(todo, fi[b <= tol])
+        if search == "pivot" and steps and todo.size:
+            zeta = net.zeta(X[todo])
+            for i, z in zip(todo, zeta):
+                Ub, b, sg, k = self._pivot_search(X[i], z, lo[i], hi[i], pattern[i].copy(), steps, tol)
+                used[i] += k
+                if Ub is not None and (b <= tol or (tol == 0 and b < bound[i])):
+                    Uout[i], bound[i], sig_out[i] = Ub, b, sg
+            return PolishResult(Uout, bound, sig_out, used)
         for it in range(steps):
             if todo.size == 0:
                 break

@@ -381,7 +381,7 @@ static int lc_pivot(const lc_dims *d, const lc_weights *w, const double *x, cons
 {
     const int p = d->p;
     int A[p];
-    double sig[p], t[p], y[p], uf[d->m > 0 ? d->m : 1];
+    double sig[p], t[p], y[p], vn[p], uf[d->m > 0 ? d->m : 1];
     uint64_t seen[d->psteps > 0 ? d->psteps : 1];
     for (int step = 0; step < d->psteps; step++) {
         (*solves)++;
@@ -415,19 +415,25 @@ static int lc_pivot(const lc_dims *d, const lc_weights *w, const double *x, cons
             for (int c = a + 1; c < k; c++) s -= L[(size_t)c * p + a] * sig[A[c]];
             sig[A[a]] = s / L[(size_t)a * p + a];
         }
-        double worst = 0, vworst = 0;
+        /* v = zeta + D sigma, by the rows of the active units (D is symmetric up to its
+         * rounding, so that the sums run over contiguous memory; v only picks the pivot) */
+        for (int i = 0; i < p; i++) vn[i] = zeta[i];
+        for (int a = 0; a < k; a++) {
+            const double sa = sig[A[a]];
+            const double *Da = w->D + (size_t)A[a] * p;
+            for (int i = 0; i < p; i++) vn[i] += sa * Da[i];
+        }
+        double worst = 0;
         int jw = -1;
         for (int i = 0; i < p; i++) {          /* the largest violation, first on ties */
             double viol;
-            double vn = zeta[i];
             if (pat[i]) {
                 viol = pat[i] > 0 ? -sig[i] : sig[i];
             } else {
-                for (int a = 0; a < k; a++) vn += w->D[(size_t)i * p + A[a]] * sig[A[a]];
-                const double up = vn - hi[i], dn = lo[i] - vn;
+                const double up = vn[i] - hi[i], dn = lo[i] - vn[i];
                 viol = up > dn ? up : dn;
             }
-            if (viol > worst) { worst = viol; jw = i; vworst = vn; }
+            if (viol > worst) { worst = viol; jw = i; }
         }
         if (jw < 0) {
             const double b = lc_certify(d, w, x, sig, pat, lo, hi, uf);
@@ -438,7 +444,7 @@ static int lc_pivot(const lc_dims *d, const lc_weights *w, const double *x, cons
             }
             return 0;
         }
-        pat[jw] = pat[jw] ? 0 : (vworst > hi[jw] ? 1 : -1);
+        pat[jw] = pat[jw] ? 0 : (vn[jw] > hi[jw] ? 1 : -1);
         uint64_t h = 14695981039346656037ULL;   /* FNV-1a of the pattern */
         for (int i = 0; i < p; i++) h = (h ^ (uint8_t)pat[i]) * 1099511628211ULL;
         for (int q = 0; q < step; q++)

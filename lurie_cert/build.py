@@ -50,6 +50,7 @@ MEASURED_SCHEDULES = (PolishSchedule(1, 1, 16), PolishSchedule(1, 1, 32), Polish
                       PolishSchedule(4, 1, 16), PolishSchedule(4, 4, 16), PolishSchedule(8, 4, 16),
                       PolishSchedule(16, 4, 16))
 _TIMING_REPEATS = 3
+_TIMING_STATES = 2000  # certified sampled states (repeated) per timed run
 _NO_CACHE_MARGIN = 1.1  # a network without a cache is kept unless one with a cache is this much faster
 
 
@@ -291,12 +292,16 @@ def _measure_schedule(net, mpc, tol, box_lo, box_hi, X, U_star, cache, sched, si
         res = replace(res, **fields)
     # CPU time per certified state, one thread, the least of a few runs (other jobs on the cores
     # only add time); the uncertified states, which run to the cap, are counted apart
+    # (repeated to _TIMING_STATES, less the time of one state: the call's own fixed cost)
     good = X[res.bound <= tol]
+    good = np.tile(good, (-(-_TIMING_STATES // max(1, good.shape[0])), 1))
     cpu = np.inf
     for _ in range(_TIMING_REPEATS if good.shape[0] else 0):
         t0 = time.process_time()
+        evaluate_batch(cand, good[:1], threads=1)
+        t1 = time.process_time()
         evaluate_batch(cand, good, threads=1)
-        cpu = min(cpu, time.process_time() - t0)
+        cpu = min(cpu, max(0.0, (time.process_time() - t1) - (t1 - t0)))
     err = np.abs(res.U - U_star).max(axis=1)
     row = {"scaling": net.scaling, "gain": "0", "certified": False, "claim": "measured",
            "rate": None, "lower_bound": None, "depth": cap, "layer_cost": _layer_cost(p, K),

@@ -9,8 +9,9 @@ runs, as separate processes with one BLAS thread:
    ``getrusage``), its peak memory, and what it chose;
 2. ``lurie-cert evaluate NET.npz --states X.npy --output U.npy --report R.csv --threads 1 --json``
    on ``--states`` random feasible states of the box (infeasible ones
-   redrawn), wall-clock and CPU of the whole command, and the same with
-   ``--fallback exact``;
+   redrawn), wall-clock and CPU of the whole command, the same with
+   ``--fallback exact``, and the whole command again on the states
+   repeated ``--repeat`` times (its fixed cost spread as in a batch run);
 3. ``lurie-cert certify PROBLEM --state-box BOX --json`` (regional), against
    its ``--time-budget`` (default 60 s);
 
@@ -131,7 +132,7 @@ def cache_hit_rate(built, X, tol):
     return float((law.sum() + found.sum()) / X.shape[0])
 
 
-def one_problem(name, states, samples, seed, tmp, say):
+def one_problem(name, states, samples, seed, repeat, tmp, say):
     problem, meta = load_suite_problem(SUITE_DIR / f"{name}.toml")
     qp = as_qp(problem)
     lo, hi = np.asarray(meta["state_box_lo"], float), np.asarray(meta["state_box_hi"], float)
@@ -151,7 +152,8 @@ def one_problem(name, states, samples, seed, tmp, say):
                cached_sets=int(ch["cached_sets"]), build_uncertified=int(b["check"]["uncertified"]),
                build_states=int(b["check"]["states"]),
                schedules_measured=[{k: c[k] for k in ("schedule", "layers_mean", "solves_mean", "uncertified",
-                                                      "work", "measured_states")} for c in b["candidates"]])
+                                                      "work", "measured_states", "cpu_us_per_state")}
+                                   for c in b["candidates"]])
     say(f"  build {wall:.0f} s wall, {cpu:.0f} s CPU, {mem:.0f} MiB; {ch['schedule']}, cap {b['depth']}")
 
     X, U_exact, infeasible, kkt = feasible_states(problem, lo, hi, states, seed)
@@ -168,6 +170,11 @@ def one_problem(name, states, samples, seed, tmp, say):
     code_f, ef, wall_f, cpu_f, _ = run_cli(["evaluate", net, "--states", X_path, "--output", U_path,
                                             "--report", R_path, "--threads", 1, "--fallback", "exact"])
     Uf = np.load(U_path)
+    # the whole command again on the states repeated: the fixed cost (Python, loading the file) spread
+    # over more states, as in a batch run; the kernel's work per state does not depend on the others
+    Xr_path = Path(tmp) / f"{name}_Xr.npy"
+    np.save(Xr_path, np.tile(X, (repeat, 1)))
+    _, _, wall_r, cpu_r, _ = run_cli(["evaluate", net, "--states", Xr_path, "--output", U_path, "--threads", 1])
 
     built = load_network(net)
     evaluate_batch(built, X[:8], threads=1)  # the cache's law certificates, once
@@ -189,6 +196,10 @@ def one_problem(name, states, samples, seed, tmp, say):
         "daqp_us_mean": daqp_us, "daqp_us_median": 1e6 * float(np.median(t_daqp)),
         "daqp_not_optimal": int(bad), "daqp_vs_exact_max": float(np.abs(U_daqp - u_star).max()),
         "ratio_whole_cpu": 1e6 * cpu_e / X.shape[0] / daqp_us,
+        "repeat": int(repeat), "eval_repeat_states": int(repeat * X.shape[0]),
+        "eval_repeat_cpu_us": 1e6 * cpu_r / (repeat * X.shape[0]),
+        "eval_repeat_wall_us": 1e6 * wall_r / (repeat * X.shape[0]),
+        "ratio_whole_repeat_cpu": 1e6 * cpu_r / (repeat * X.shape[0]) / daqp_us,
         "ratio_kernel_cpu": 1e6 * k_cpu / X.shape[0] / daqp_us,
         "layers_mean": float(layers.mean()), "layers_median": float(np.median(layers)),
         "layers_max": int(layers.max()), "solves_mean": float(res.solves.mean()),
@@ -239,21 +250,24 @@ def render(rows, argv, started):
                  f"{r['cap']} layers |")
     L += ["", "## Evaluation on random feasible states of the box (`lurie-cert evaluate NET.npz --states X.npy "
           "--threads 1`)", "",
-          "| problem | states | whole command (CPU) | kernel (CPU) | DAQP (its timer, mean / median) | whole / DAQP "
-          "| kernel / DAQP | layers mean / median / max | solves mean / max | cache hit | certified at 1e-6 | "
-          "unsound (exact / DAQP) | `--fallback exact` max rel. error |",
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| problem | states | whole command (CPU) | whole, states repeated (CPU) | kernel (CPU) | DAQP (its "
+          "timer, mean / median) | whole / DAQP (repeated) | kernel / DAQP | layers mean / median / max | solves "
+          "mean / max | cache hit | certified at 1e-6 | unsound (exact / DAQP) | `--fallback exact` max rel. error |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         if "states" not in r:
             continue
         L.append(f"| {r['name']} | {r['states']} | {r['eval_cpu_us']:.1f} µs (wall {r['eval_wall_us']:.1f}) | "
-                 f"{r['kernel_cpu_us']:.1f} µs | {r['daqp_us_mean']:.1f} / {r['daqp_us_median']:.1f} µs | "
-                 f"**{r['ratio_whole_cpu']:.2f}** | **{r['ratio_kernel_cpu']:.2f}** | {r['layers_mean']:.2f} / "
+                 f"{r['eval_repeat_cpu_us']:.1f} µs ({r['eval_repeat_states']} states; wall "
+                 f"{r['eval_repeat_wall_us']:.1f}) | {r['kernel_cpu_us']:.1f} µs | {r['daqp_us_mean']:.1f} / "
+                 f"{r['daqp_us_median']:.1f} µs | **{r['ratio_whole_cpu']:.2f}** ({r['ratio_whole_repeat_cpu']:.2f}) | "
+                 f"**{r['ratio_kernel_cpu']:.2f}** | {r['layers_mean']:.2f} / "
                  f"{r['layers_median']:.0f} / {r['layers_max']} | {r['solves_mean']:.2f} / {r['solves_max']} | "
                  f"{100 * r['cache_hit_rate']:.1f}% | {100 * r['certified_share']:.2f}% | "
                  f"{r['unsound_vs_exact']} / {r['unsound_vs_daqp']} | {r['fallback_rel_error_max']:.2g} |")
     L += ["", "The whole command's time includes starting Python, loading the file (and re-deriving the "
-          "cache's laws and certificates from the QP), the kernel, and writing the outputs; the kernel's "
+          "cache's laws and certificates from the QP, where the network has a cache), the kernel, and writing "
+          "the outputs (with `--report R.csv`; the repeated run writes the controls only); the kernel's "
           "is `evaluate_batch` alone, one thread, after a first call. DAQP's is its own C timer on the cold "
           "solve (no warm start), simple bounds on the inputs and two-sided general rows. Cache hit: the "
           "share of the states whose pattern at the schedule's first polish layer finds a cached set whose "
@@ -268,7 +282,8 @@ def render(rows, argv, started):
     for r in rows:
         for c in r.get("schedules_measured", []):
             L.append(f"- {r['name']}: {c['schedule']}: {c['layers_mean']:.2f} layers, {c['solves_mean']:.2f} "
-                     f"solves, {c['uncertified']} uncertified of {c.get('measured_states')} states")
+                     f"solves, {c['uncertified']} uncertified of {c.get('measured_states')} states, "
+                     f"{c.get('cpu_us_per_state', float('nan')):.1f} µs CPU per certified state")
     return "\n".join(L) + "\n"
 
 
@@ -279,11 +294,13 @@ def main(argv=None):
     ap.add_argument("--states", type=int, default=10000, help="feasible states evaluated (default 1e4)")
     ap.add_argument("--samples", type=int, default=2000, help="build --samples (default 2000, the CLI's)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=10, help="the whole command timed again on the states "
+                                                            "repeated this many times (default 10)")
     ap.add_argument("--quick", action="store_true", help="double_integrator_state, 300 states, 200 samples")
     ap.add_argument("--out", default=str(HERE))
     args = ap.parse_args(argv)
     if args.quick:
-        args.problems, args.states, args.samples = "double_integrator_state", 300, 200
+        args.problems, args.states, args.samples, args.repeat = "double_integrator_state", 300, 200, 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     started = time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())
@@ -294,7 +311,7 @@ def main(argv=None):
 
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.problems.split(","):
-            r = one_problem(name, args.states, args.samples, args.seed, tmp, say)
+            r = one_problem(name, args.states, args.samples, args.seed, args.repeat, tmp, say)
             rows.append(r)
             fails += int(r.get("unsound_vs_exact", 0) > 0 or r.get("fallback_above_1e-9", 0) > 0)
             (out / "state_constrained_speed.json").write_text(json.dumps(

@@ -17,9 +17,10 @@ runs, as separate processes with one BLAS thread:
 
 and in this process: the kernel alone (``evaluate_batch``, one thread, the
 second of two calls: the first one also derives the cache's law
-certificates), and DAQP's C solve on the same states (simple-bound /
-general-row form, its own timer ``info["solve_time"]``, cold start:
-:func:`state_constraints.daqp_times`).  Soundness: no reported bound below
+certificates; the least of three runs), and DAQP's C solve on the same
+states (simple-bound / general-row form, its own timer
+``info["solve_time"]``, cold start, as :func:`state_constraints.daqp_times`;
+per state the least of three solves).  Soundness: no reported bound below
 the actual error, against the exact MPC (:func:`lurie_cert.exact.solve_exact`,
 KKT verified) and against DAQP's solution (an independent solver); with
 ``--fallback exact`` every first move within 1e-9 of the exact one
@@ -94,8 +95,12 @@ def run_cli(argv):
     return proc.returncode, data, wall, cpu, after.ru_maxrss / 1024
 
 
-def daqp_solve(qp, X, m):
-    """DAQP, cold, on every state: its own solve times (s), first moves, and non-optimal exits."""
+def daqp_solve(qp, X, m, repeats=3):
+    """DAQP, cold, on every state: its own solve times (s), first moves, and non-optimal exits.
+
+    Each state is solved ``repeats`` times, each a cold start; its time is the least of them (DAQP's
+    timer is a clock: on shared cores a solve descheduled half-way counts the other job's time).
+    """
     import daqp
     from ctypes import c_int
 
@@ -107,9 +112,12 @@ def daqp_solve(qp, X, m):
     t, U, bad = np.empty(X.shape[0]), np.empty((X.shape[0], m)), 0
     for i, x in enumerate(X):
         f, bu, bl = data(x)
-        model.update(f=f, bupper=bu, blower=bl, sense=sense.copy())
-        u, _, flag, info = model.solve()
-        t[i], U[i] = info["solve_time"], np.asarray(u)[:m]
+        best = np.inf
+        for _ in range(repeats):
+            model.update(f=f, bupper=bu, blower=bl, sense=sense.copy())
+            u, _, flag, info = model.solve()
+            best = min(best, info["solve_time"])
+        t[i], U[i] = best, np.asarray(u)[:m]
         bad += int(flag != 1)
     return t, U, bad
 
@@ -178,9 +186,11 @@ def one_problem(name, states, samples, seed, repeat, tmp, say):
 
     built = load_network(net)
     evaluate_batch(built, X[:8], threads=1)  # the cache's law certificates, once
-    c0 = time.process_time()
-    res = evaluate_batch(built, X, threads=1)
-    k_cpu = time.process_time() - c0
+    k_cpu = np.inf
+    for _ in range(3):  # the least of three runs, as for DAQP
+        c0 = time.process_time()
+        res = evaluate_batch(built, X, threads=1)
+        k_cpu = min(k_cpu, time.process_time() - c0)
     say("  DAQP on the same states")
     t_daqp, U_daqp, bad = daqp_solve(qp, X, m)
 
@@ -269,7 +279,9 @@ def render(rows, argv, started):
           "cache's laws and certificates from the QP, where the network has a cache), the kernel, and writing "
           "the outputs (with `--report R.csv`; the repeated run writes the controls only); the kernel's "
           "is `evaluate_batch` alone, one thread, after a first call. DAQP's is its own C timer on the cold "
-          "solve (no warm start), simple bounds on the inputs and two-sided general rows. Cache hit: the "
+          "solve (no warm start), simple bounds on the inputs and two-sided general rows, per state the least "
+          "of three cold solves (its timer is a clock: a solve descheduled on shared cores counts the other "
+          "job's time); the kernel's likewise the least of three runs. Cache hit: the "
           "share of the states whose pattern at the schedule's first polish layer finds a cached set whose "
           "law certificate or region holds (numpy reference of the cache).", "",
           "## Regional certificate (`lurie-cert certify PROBLEM --state-box BOX`)", "",

@@ -37,7 +37,7 @@ def test_quick_report_is_written_and_sound(tmp_path):
     assert "| problem | units / variables | build states (vertices + random) |" in md
     assert "## Route 2: the soft MPC, certified a priori" in md
     assert "## The two routes side by side" in md
-    assert "| double_integrator_velocity | 20 / 10 | 4 + 100 |" in md
+    assert "| double_integrator_velocity | 20 / 10 | 0 + 100 |" in md  # the hard route solves no vertex
     assert "## Time per state, against DAQP's C solve" in md
     # the depth is labelled as what it is, in the side-by-side table
     assert re.search(r"\| double_integrator_velocity \| the hard MPC \| \d+ \(measured cap, not a bound\) \|", md)

@@ -46,11 +46,10 @@ _SIMD = 4  # a layer runs over SIMD lanes of states; the polish is scalar
 # Schedules tried for a network without a convergence certificate, each with and without the
 # active-set cache: its single-pivot search moves one unit per solve, so it needs more steps,
 # and predicts a nearly right set from fewer layers.
-MEASURED_SCHEDULES = (PolishSchedule(1, 1, 16), PolishSchedule(1, 1, 32), PolishSchedule(2, 1, 16),
-                      PolishSchedule(4, 1, 16), PolishSchedule(4, 4, 16), PolishSchedule(8, 4, 16),
+MEASURED_SCHEDULES = (PolishSchedule(1, 1, 32), PolishSchedule(2, 1, 16), PolishSchedule(4, 4, 16),
                       PolishSchedule(16, 4, 16))
 _TIMING_REPEATS = 3
-_TIMING_STATES = 2000  # certified sampled states (repeated) per timed run
+_TIMING_STATES = 1500  # certified sampled states (repeated) per timed run
 _NO_CACHE_MARGIN = 1.1  # a network without a cache is kept unless one with a cache is this much faster
 
 
@@ -329,7 +328,8 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
     layers a sampled state needed to be certified (at least 32, at most
     ``_MEASURE_CAP``); it is labelled as measured, not certified.
 
-    Each schedule is measured on the first ``_MEASURE_STATES`` samples
+    Each schedule of ``MEASURED_SCHEDULES``, with and without the cache, is
+    measured on the first ``_MEASURE_STATES`` samples
     (independent runs: on a Dask cluster with ``scheduler``); the chosen one
     then runs on every sample, which gives its cap and the check.  No state
     is solved per box vertex: with no a priori bound to certify over the

@@ -109,17 +109,17 @@ def daqp_solve(qp, X, m, repeats=3):
     sense = np.zeros(bu.size, dtype=c_int)
     model = daqp.Model()
     model.setup(H2, f, A, bu, bl, sense.copy())
-    t, U, bad = np.empty(X.shape[0]), np.empty((X.shape[0], m)), 0
+    t, t1, U, bad = np.empty(X.shape[0]), np.empty(X.shape[0]), np.empty((X.shape[0], m)), 0
     for i, x in enumerate(X):
         f, bu, bl = data(x)
-        best = np.inf
+        times = []
         for _ in range(repeats):
             model.update(f=f, bupper=bu, blower=bl, sense=sense.copy())
             u, _, flag, info = model.solve()
-            best = min(best, info["solve_time"])
-        t[i], U[i] = best, np.asarray(u)[:m]
+            times.append(info["solve_time"])
+        t[i], t1[i], U[i] = min(times), times[0], np.asarray(u)[:m]
         bad += int(flag != 1)
-    return t, U, bad
+    return t, t1, U, bad
 
 
 def cache_hit_rate(built, X, tol):
@@ -192,7 +192,7 @@ def one_problem(name, states, samples, seed, repeat, tmp, say):
         res = evaluate_batch(built, X, threads=1)
         k_cpu = min(k_cpu, time.process_time() - c0)
     say("  DAQP on the same states")
-    t_daqp, U_daqp, bad = daqp_solve(qp, X, m)
+    t_daqp, t_daqp1, U_daqp, bad = daqp_solve(qp, X, m)
 
     err = np.abs(U - u_star).max(axis=1)
     err_daqp = np.abs(U - U_daqp).max(axis=1)
@@ -204,6 +204,9 @@ def one_problem(name, states, samples, seed, repeat, tmp, say):
         "eval_exit": code_e, "eval_wall_us": 1e6 * wall_e / X.shape[0], "eval_cpu_us": 1e6 * cpu_e / X.shape[0],
         "kernel_cpu_us": 1e6 * k_cpu / X.shape[0],
         "daqp_us_mean": daqp_us, "daqp_us_median": 1e6 * float(np.median(t_daqp)),
+        "daqp_first_solve_us_mean": 1e6 * float(t_daqp1.mean()),
+        "daqp_first_solve_us_median": 1e6 * float(np.median(t_daqp1)),
+        "ratio_kernel_cpu_vs_first_solve": 1e6 * k_cpu / X.shape[0] / (1e6 * float(t_daqp1.mean())),
         "daqp_not_optimal": int(bad), "daqp_vs_exact_max": float(np.abs(U_daqp - u_star).max()),
         "ratio_whole_cpu": 1e6 * cpu_e / X.shape[0] / daqp_us,
         "repeat": int(repeat), "eval_repeat_states": int(repeat * X.shape[0]),
@@ -261,7 +264,8 @@ def render(rows, argv, started):
     L += ["", "## Evaluation on random feasible states of the box (`lurie-cert evaluate NET.npz --states X.npy "
           "--threads 1`)", "",
           "| problem | states | whole command (CPU) | whole, states repeated (CPU) | kernel (CPU) | DAQP (its "
-          "timer, mean / median) | whole / DAQP (repeated) | kernel / DAQP | layers mean / median / max | solves "
+          "timer, best of 3: mean / median; first solve: mean / median) | whole / DAQP (repeated) | kernel / DAQP "
+          "(vs first solves) | layers mean / median / max | solves "
           "mean / max | cache hit | certified at 1e-6 | unsound (exact / DAQP) | `--fallback exact` max rel. error |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -270,8 +274,10 @@ def render(rows, argv, started):
         L.append(f"| {r['name']} | {r['states']} | {r['eval_cpu_us']:.1f} µs (wall {r['eval_wall_us']:.1f}) | "
                  f"{r['eval_repeat_cpu_us']:.1f} µs ({r['eval_repeat_states']} states; wall "
                  f"{r['eval_repeat_wall_us']:.1f}) | {r['kernel_cpu_us']:.1f} µs | {r['daqp_us_mean']:.1f} / "
-                 f"{r['daqp_us_median']:.1f} µs | **{r['ratio_whole_cpu']:.2f}** ({r['ratio_whole_repeat_cpu']:.2f}) | "
-                 f"**{r['ratio_kernel_cpu']:.2f}** | {r['layers_mean']:.2f} / "
+                 f"{r['daqp_us_median']:.1f} µs; {r['daqp_first_solve_us_mean']:.1f} / "
+                 f"{r['daqp_first_solve_us_median']:.1f} µs | **{r['ratio_whole_cpu']:.2f}** "
+                 f"({r['ratio_whole_repeat_cpu']:.2f}) | **{r['ratio_kernel_cpu']:.2f}** "
+                 f"({r['ratio_kernel_cpu_vs_first_solve']:.2f}) | {r['layers_mean']:.2f} / "
                  f"{r['layers_median']:.0f} / {r['layers_max']} | {r['solves_mean']:.2f} / {r['solves_max']} | "
                  f"{100 * r['cache_hit_rate']:.1f}% | {100 * r['certified_share']:.2f}% | "
                  f"{r['unsound_vs_exact']} / {r['unsound_vs_daqp']} | {r['fallback_rel_error_max']:.2g} |")
@@ -281,7 +287,9 @@ def render(rows, argv, started):
           "is `evaluate_batch` alone, one thread, after a first call. DAQP's is its own C timer on the cold "
           "solve (no warm start), simple bounds on the inputs and two-sided general rows, per state the least "
           "of three cold solves (its timer is a clock: a solve descheduled on shared cores counts the other "
-          "job's time); the kernel's likewise the least of three runs. Cache hit: the "
+          "job's time; but the second and third solves of a state also find its data in the caches, which "
+          "favours DAQP; the first solves are given too); the kernel's likewise the least of three runs over "
+          "all the states. The ratios use the best-of-3 figure. Cache hit: the "
           "share of the states whose pattern at the schedule's first polish layer finds a cached set whose "
           "law certificate or region holds (numpy reference of the cache).", "",
           "## Regional certificate (`lurie-cert certify PROBLEM --state-box BOX`)", "",

@@ -134,3 +134,8 @@ def test_a_scheduler_without_dask_is_refused_with_a_reason():
     else:
         pytest.skip("dask is installed")
     assert _run_jobs(max, [(1, 2), (4, 3)], None) == [2, 4]
+
+
+def test_a_local_dask_cluster_runs_the_jobs_in_order():
+    pytest.importorskip("dask.distributed")
+    assert _run_jobs(max, [(1, 2), (4, 3), (5, 6)], "local") == [2, 4, 6]

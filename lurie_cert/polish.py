@@ -16,6 +16,10 @@ duality gap bounds ``||ū - u*||_H``, hence every entry of the first move.
 Where it fails, one primal-dual active-set step (Hintermüller, Ito &
 Kunisch, SIAM J. Optim. 2002; a semismooth Newton step on the network's
 fixed-point equation) proposes the next set: the pattern of ``D σ + ζ``.
+With more units than variables (state constraints) that step jumps among
+dependent sets; there the search moves one unit per solve instead
+(``search="pivot"``, :meth:`Polisher._pivot_search`).  Either search only
+proposes sets: what is returned is certified the same way.
 
 The same certificate applies to any iterate (``σ = σ(v)``), polished or
 not, so a state is certified at run time whether or not the network has a

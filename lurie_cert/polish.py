@@ -18,7 +18,7 @@ Kunisch, SIAM J. Optim. 2002; a semismooth Newton step on the network's
 fixed-point equation) proposes the next set: the pattern of ``D σ + ζ``.
 With more units than variables (state constraints) that step jumps among
 dependent sets; there the search moves one unit per solve instead
-(``search="pivot"``, :meth:`Polisher._pivot_search`).  Either search only
+(``search="pivot"``, ``Polisher._pivot_search``).  Either search only
 proposes sets: what is returned is certified the same way.
 
 The same certificate applies to any iterate (``σ = σ(v)``), polished or
@@ -900,7 +900,7 @@ class Polisher:
         (with ``tol=0``, it runs until the active set stops moving, keeping
         the best point).  Returns a :class:`PolishResult`; states never
         certified keep ``bound = inf``.  ``search="pivot"`` moves one unit
-        per solve (:meth:`_pivot_search`; networks without a convergence
+        per solve (``_pivot_search``; networks without a convergence
         certificate, whose many dependent sets defeat the Newton steps).
         """
         check_choice(singular, SINGULAR, "singular")

@@ -22,6 +22,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -32,7 +33,8 @@ from .errors import InfeasibleStateError, InputError, NotCertifiable
 from .netfile import BuiltNetwork, PolishSchedule
 from .network import FORMULATIONS, SCALINGS, implicit_network, obstruction
 
-__all__ = ["build_network", "synthesize_network", "BuildResult", "NetworkSynthesis", "SCHEDULES", "STRUCTURES"]
+__all__ = ["build_network", "synthesize_network", "BuildResult", "NetworkSynthesis", "SCHEDULES",
+           "MEASURED_SCHEDULES", "STRUCTURES"]
 
 STRUCTURES = ("full", "diagonal", "scalar")  # the gains ``structure=`` allows
 
@@ -41,6 +43,14 @@ STRUCTURES = ("full", "diagonal", "scalar")  # the gains ``structure=`` allows
 SCHEDULES = (PolishSchedule(1, 1, 8), PolishSchedule(1, 1, 4), PolishSchedule(2, 1, 8),
              PolishSchedule(4, 1, 8), PolishSchedule(8, 2, 8), PolishSchedule(16, 4, 8))
 _SIMD = 4  # a layer runs over SIMD lanes of states; the polish is scalar
+# Schedules tried for a network without a convergence certificate, each with and without the
+# active-set cache: its single-pivot search moves one unit per solve, so it needs more steps,
+# and predicts a nearly right set from fewer layers.
+MEASURED_SCHEDULES = (PolishSchedule(1, 1, 32), PolishSchedule(2, 1, 16), PolishSchedule(4, 4, 16),
+                      PolishSchedule(16, 4, 16))
+_TIMING_REPEATS = 3
+_TIMING_STATES = 1500  # certified sampled states (repeated) per timed run
+_NO_CACHE_MARGIN = 1.1  # a network without a cache is kept unless one with a cache is this much faster
 
 
 _SCALING_NAMES = {"none": "none", "jacobi": "jacobi", "auto": "min-condition (geometric)"}
@@ -333,8 +343,70 @@ class _Reference:
                  + f"] error {err[i]:.3g} > bound {np.asarray(bound)[i]:.3g}" for i in bad[:k]]
         return "; ".join(parts) + (" ..." if bad.size > k else "")
 
+    def __getitem__(self, rows) -> "_Reference":
+        """The reference at a subset of its states (refinements carried over)."""
+        sub = _Reference(self.qp, self.X[rows], self.U[rows])
+        sub.refined = self.refined[rows].copy()
+        return sub
 
-def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say):
+
+_MEASURE_STATES = 400  # sampled states on which each schedule is measured (the chosen one: on all)
+
+
+def _measure_schedule(net, mpc, tol, box_lo, box_hi, X, U_star, cache, sched, sizes):
+    """``(row, built, res, err)``: the network ``sched`` polishes, its cap measured on ``X``.
+
+    The cap is twice the most layers a certified state of ``X`` needed
+    (within [32, ``_MEASURE_CAP``]).  One run at ``_MEASURE_CAP`` gives it;
+    a state's evaluation up to layer ``cap - 1`` does not depend on the
+    depth, so only the states that reached ``cap`` are run again with it.
+    """
+    from .fasteval import evaluate_batch
+
+    p = net.n_units
+    K = np.zeros((p, p))
+    probe = BuiltNetwork(net=net, gain=K, depth=_MEASURE_CAP, tol=float(tol), region_lo=box_lo,
+                         region_hi=box_hi, claim="measured", problem=mpc, polish=sched, cache=cache)
+    res = evaluate_batch(probe, X)
+    ok = res.bound <= tol
+    cap = int(min(_MEASURE_CAP, max(32, 2 * int(res.layers[ok].max(initial=0)))))
+    cand = replace(probe, depth=cap)
+    redo = np.flatnonzero(res.layers >= cap)
+    if redo.size:
+        again = evaluate_batch(cand, X[redo])
+        fields = {k: np.array(getattr(res, k)) for k in ("U", "layers", "bound", "inside", "polished", "solves")}
+        for k in fields:
+            fields[k][redo] = getattr(again, k)
+        res = replace(res, **fields)
+    # CPU time per certified state, one thread, the least of a few runs (other jobs on the cores
+    # only add time); the uncertified states, which run to the cap, are counted apart
+    # (repeated to _TIMING_STATES, less the time of one state: the call's own fixed cost)
+    good = X[res.bound <= tol]
+    good = np.tile(good, (-(-_TIMING_STATES // max(1, good.shape[0])), 1))
+    cpu = np.inf
+    for _ in range(_TIMING_REPEATS if good.shape[0] else 0):
+        t0 = time.process_time()
+        evaluate_batch(cand, good[:1], threads=1)
+        t1 = time.process_time()
+        evaluate_batch(cand, good, threads=1)
+        cpu = min(cpu, max(0.0, (time.process_time() - t1) - (t1 - t0)))
+    err = U_star.error(res.U, res.bound)
+    row = {"scaling": net.scaling, "gain": "0", "certified": False, "claim": "measured",
+           "rate": None, "lower_bound": None, "depth": cap, "layer_cost": _layer_cost(p, K),
+           "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps"
+                       + ("" if cache is not None else ", no cache"),
+           "cached_sets": 0 if cand.cache is None else cand.cache.n_sets,
+           "measured_states": int(X.shape[0]), "cpu_us_per_state": 1e6 * cpu / max(1, good.shape[0]),
+           "layers_mean": float(res.layers.mean()), "layers_max": int(res.layers.max()),
+           "solves_mean": float(res.solves.mean()), "polished": float(res.polished.mean()),
+           "work": _work(net, K, res, sizes),
+           "unsound": int(np.count_nonzero(err > res.bound)),
+           "uncertified": int(np.count_nonzero(~(res.bound <= tol))), "error_max": float(err.max())}
+    return row, cand, res, err
+
+
+def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say,
+                    scheduler=None):
     """A network without a convergence certificate: every evaluation is certified at run time.
 
     No slope-class certificate can exist here (``obs``: docs/design-notes.md §2).
@@ -344,8 +416,15 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
     its duality gap.  The cap on the layers is measured: twice the most
     layers a sampled state needed to be certified (at least 32, at most
     ``_MEASURE_CAP``); it is labelled as measured, not certified.
+
+    Each schedule of ``MEASURED_SCHEDULES``, with and without the cache, is
+    measured on the first ``_MEASURE_STATES`` samples
+    (independent runs: on a Dask cluster with ``scheduler``); the chosen one
+    then runs on every sample, which gives its cap and the check.  No state
+    is solved per box vertex: with no a priori bound to certify over the
+    box, its vertices are states like any other (and run to the cap where
+    the state bounds bind at a corner), so the samples are random states.
     """
-    from .fasteval import evaluate_batch
     from .network import unroll
     from .polish import ActiveSetCache, unit_pattern
 
@@ -353,36 +432,38 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
     net = net.with_scale(net.scale, "lambda_max-normalised (no certificate exists)")
     p = net.n_units
     K = np.zeros((p, p))
-    rows, caches, best = [], {}, None
-    for sched in SCHEDULES:
-        if Xc.shape[0] and sched.first not in caches:
-            Vg = unroll(net, Xc, depth=sched.first, gain=K).V
-            caches[sched.first] = ActiveSetCache.from_samples(net, unit_pattern(Vg, *net.thresholds(Xc)),
-                                                              optimal)
-        say(f"build: no certificate can exist; measuring the polish schedule {sched}")
-        probe = BuiltNetwork(net=net, gain=K, depth=_MEASURE_CAP, tol=float(tol), region_lo=box_lo,
-                             region_hi=box_hi, claim="measured", problem=mpc, polish=sched,
-                             cache=caches.get(sched.first))
-        res = evaluate_batch(probe, X)
-        ok = res.bound <= tol
-        cap = int(min(_MEASURE_CAP, max(32, 2 * int(res.layers[ok].max(initial=0)))))
-        cand = replace(probe, depth=cap)
-        res = evaluate_batch(cand, X)
-        err = U_star.error(res.U, res.bound)
-        row = {"scaling": net.scaling, "gain": "0", "certified": False, "claim": "measured",
-               "rate": None, "lower_bound": None, "depth": cap, "layer_cost": _layer_cost(p, K),
-               "schedule": f"first {sched.first}, every {sched.every}, {sched.steps} steps",
-               "cached_sets": 0 if cand.cache is None else cand.cache.n_sets,
-               "layers_mean": float(res.layers.mean()), "layers_max": int(res.layers.max()),
-               "solves_mean": float(res.solves.mean()), "polished": float(res.polished.mean()),
-               "work": _work(net, K, res, (p, qp.nu, qp.n)),
-               "unsound": int(np.count_nonzero(err > res.bound)),
-               "uncertified": int(np.count_nonzero(~(res.bound <= tol))), "error_max": float(err.max())}
-        rows.append(row)
-        key = (row["unsound"], row["uncertified"], row["work"])
-        if best is None or key < best[0]:
-            best = (key, row, cand, res, err)
-    _, row, built, res, err = best
+    sizes = (p, qp.nu, qp.n)
+    caches = {}
+    for first in sorted({sched.first for sched in SCHEDULES}):
+        if Xc.shape[0]:
+            Vg = unroll(net, Xc, depth=first, gain=K).V
+            caches[first] = ActiveSetCache.from_samples(net, unit_pattern(Vg, *net.thresholds(Xc)), optimal)
+    few = np.arange(min(X.shape[0], _MEASURE_STATES))
+    trials = [(sched, caches.get(sched.first)) for sched in MEASURED_SCHEDULES]
+    trials += [(sched, None) for sched in MEASURED_SCHEDULES if caches.get(sched.first) is not None]
+    say(f"build: no certificate can exist; measuring {len(trials)} polish schedules on {few.size} "
+        f"sampled states" + (f" (Dask scheduler {scheduler})" if scheduler else ""))
+    jobs = [(net, mpc, tol, box_lo, box_hi, X[few], U_star[few], cache, sched, sizes) for sched, cache in trials]
+    measured = _run_jobs(_measure_schedule, jobs, scheduler)
+    rows = [m[0] for m in measured]
+    # the fewest uncertified states, then the least measured CPU time (the cost model's solves do not
+    # price a single pivot or a cached law); no cache unless one is clearly faster (it costs a
+    # derivation of its laws on every load)
+    least = min(r["uncertified"] for r in rows if r["unsound"] == 0) if any(r["unsound"] == 0 for r in rows) \
+        else min(r["uncertified"] for r in rows)
+    slack = max(1, int(0.0025 * few.size))  # a state or two apart is sampling noise, not coverage
+    fit = [i for i, r in enumerate(rows) if r["unsound"] == 0 and r["uncertified"] <= least + slack] \
+        or list(range(len(rows)))
+    fastest = min(rows[i]["cpu_us_per_state"] for i in fit)
+    plain = [i for i in fit if trials[i][1] is None and rows[i]["cpu_us_per_state"] <= _NO_CACHE_MARGIN * fastest]
+    best = min(plain or fit, key=lambda i: rows[i]["cpu_us_per_state"])
+    sched, cache = trials[best]
+    if few.size == X.shape[0]:
+        row, built, res, err = measured[best]
+    else:
+        say(f"build: the schedule {rows[best]['schedule']} on all {X.shape[0]} sampled states (its cap and "
+            f"the check)")
+        row, built, res, err = _measure_schedule(net, mpc, tol, box_lo, box_hi, X, U_star, cache, sched, sizes)
     if row["unsound"]:
         raise NotCertifiable(f"internal check failed: {row['unsound']} sampled states have an error above "
                              f"their reported bound, against the exact MPC refined on its active set "
@@ -390,9 +471,10 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
                              f"this: a certified bound below its error is a bug)")
     share = row["uncertified"] / X.shape[0]
     why = (f"no slope-class certificate can exist ({obs.reason.split(':')[0]}); the schedule with the "
-           f"fewest uncertified sampled states ({row['uncertified']}), then the least work; the cap of "
-           f"{row['depth']} layers is measured on the samples (twice the most a certified state needed, "
-           f"within [32, {_MEASURE_CAP}])")
+           f"fewest uncertified states (within {slack}: {rows[best]['uncertified']} of {few.size} measured), "
+           f"then the least measured CPU time per state (without the cache unless one is "
+           f"{_NO_CACHE_MARGIN:g}x faster); the cap of {row['depth']} layers is measured on the "
+           f"{X.shape[0]} samples (twice the most a certified state needed, within [32, {_MEASURE_CAP}])")
     built = replace(built, provenance={"built_by": "lurie-cert build", "chosen": row, "claim": "measured",
                                        "samples": int(X.shape[0]), "cache_samples": int(Xc.shape[0]),
                                        "obstruction": obs.reason})
@@ -405,6 +487,27 @@ def _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, f
               f"time (duality gap of the polished point) or counted as uncertified; the depth is a cap "
               f"measured on {X.shape[0]} sampled states, not a bound")
     return BuildResult(built, {**row, "why": why}, tuple(rows), check, status="measured", reason=reason)
+
+
+def _run_jobs(fn, jobs, scheduler):
+    """``[fn(*job) for job in jobs]``, in this process or, with ``scheduler``, on a Dask cluster.
+
+    ``scheduler`` is a Dask scheduler's address (``tcp://host:8786``) or
+    ``"local"`` for a local cluster of this machine's cores; Dask is an
+    optional dependency (``pip install lurie-cert[dask]``).
+    """
+    if not scheduler:
+        return [fn(*job) for job in jobs]
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        raise InputError("a Dask scheduler was given but dask[distributed] is not installed "
+                         "(pip install 'lurie-cert[dask]')") from None
+    if scheduler == "local":
+        with LocalCluster(processes=True, threads_per_worker=1) as cluster, Client(cluster) as client:
+            return client.gather(client.map(fn, *zip(*jobs), pure=False))
+    with Client(scheduler) as client:
+        return client.gather(client.map(fn, *zip(*jobs), pure=False))
 
 
 def soft_violation_bound(problem, weight, box_lo, box_hi) -> tuple[float, dict]:
@@ -444,7 +547,7 @@ def soft_violation_bound(problem, weight, box_lo, box_hi) -> tuple[float, dict]:
 
 def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formulation="merged",
                   scaling="auto", structure="full", check_samples=2000, cache_samples=None, seed=0,
-                  soft=None, feasible_part=False, progress=None) -> BuildResult:
+                  soft=None, feasible_part=False, scheduler=None, progress=None) -> BuildResult:
     """Build a network with a certified depth and the cheapest measured work; raise if it cannot.
 
     Parameters
@@ -478,7 +581,8 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
     cache_samples : int, optional
         Other random states whose optimal active sets fill the active-set
         cache (:class:`lurie_cert.polish.ActiveSetCache`; default
-        ``5 * check_samples``, 0 for no cache).  The work is measured on the
+        ``5 * check_samples``, ``check_samples`` for a network without a
+        convergence certificate; 0 for no cache).  The work is measured on the
         check states, which the cache has not seen.
     feasible_part : bool
         Build over the feasible part of the box: sampled states where the MPC
@@ -487,6 +591,11 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
         feasible states of the box, and the result reports
         ``feasible_fraction``, measured on the random states.  At run time an
         infeasible state is reported as such, never with a bound.
+    scheduler : str, optional
+        Where a network without a convergence certificate (state
+        constraints) measures its polish schedules: a Dask scheduler's
+        address, or ``"local"`` for a local Dask cluster (``dask`` extra);
+        default: in this process.
     progress : callable, optional
         Called with one-line strings (the CLI prints them on stderr).
 
@@ -524,9 +633,15 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
     qp = as_qp(problem)
     mpc = problem if isinstance(problem, MPCProblem) else None
     rng = np.random.default_rng(seed)
+    # the a priori bound is certified over the region: its extreme points are checked too (a network
+    # without a convergence certificate has no a priori bound, and its states are only sampled)
     extreme = region.extreme_points(rng, _EXTREME_POINTS)
+    if obs is not None:
+        extreme = extreme[:0]
     X = np.vstack([extreme, region.sample(rng, int(check_samples))])
-    n_cache = 5 * int(check_samples) if cache_samples is None else int(cache_samples)
+    # without a convergence certificate the single-pivot search finds most sets without the
+    # cache, which is then worth fewer exact solves at build time
+    n_cache = (5 if obs is None else 1) * int(check_samples) if cache_samples is None else int(cache_samples)
     Xc = region.sample(rng, n_cache)
     n_cache = Xc.shape[0]
     say(f"build: exact MPC at {X.shape[0] + n_cache} sampled states")
@@ -565,7 +680,8 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
     optimal = unit_pattern(Vc, *probe.thresholds(Xc)) if n_cache and Xc.shape[0] else None
     n_cache = Xc.shape[0]
     if obs is not None:
-        res = _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say)
+        res = _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say,
+                              scheduler=scheduler)
         if region.kind != "box":
             res = replace(res, built=replace(res.built, region=region))
         return _with_feasible_part(res, feasible_info)

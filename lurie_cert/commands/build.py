@@ -36,6 +36,10 @@ def register(sub):
                    help="build over the feasible part of the box: sampled states where the MPC has no "
                         "feasible input sequence are dropped (default: they make the build fail); the "
                         "result reports the feasible fraction, measured on the samples")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="measure the polish schedules of a network without a convergence certificate "
+                        "(state constraints) on a Dask cluster: its scheduler's address, or 'local' for "
+                        "a local cluster (needs the 'dask' extra; default: in this process)")
     p.add_argument("--sign", metavar="KEY.pem", help="sign the file with this Ed25519 private key "
                                                      "(needs the 'sign' extra; default: unsigned)")
     add_json(p)
@@ -53,7 +57,8 @@ def run(args):
     region = state_region(args, problem.n)
     res = build_network(problem, tol=args.tol, region=region, structure=args.structure,
                         scaling=args.scaling, check_samples=args.samples, seed=args.seed,
-                        soft=args.soft, feasible_part=args.feasible_part, progress=progress_printer())
+                        soft=args.soft, feasible_part=args.feasible_part, scheduler=args.scheduler,
+                        progress=progress_printer())
     save_network(args.out, res.built, sign_key=args.sign)
     data = {**res.to_json(), **_certificate_fields(res.built), "out": args.out, "signed": bool(args.sign)}
     return Outcome(0, data, res.summary() + f"\n  written to {args.out}" + (" (signed)" if args.sign else ""))

@@ -5,14 +5,39 @@
  * certificate of a point (lc_certify, as lurie_cert.polish.Polisher.certify),
  * the verified polish (lc_polish, as Polisher.polish with singular="fail"),
  * and a one-state evaluation (lc_eval_one, as the numpy backend of
- * lurie_cert.fasteval).  No dynamic memory: work arrays are variable-length
- * arrays on the stack (O(units^2 + nu) doubles).
+ * lurie_cert.fasteval).  No dynamic memory.  Work arrays are declared with
+ * LC_WORK (and the one units x units matrix with LC_WORK_MAT): in the batch
+ * kernel they are variable-length arrays sized by the problem; the C export
+ * defines LC_STATIC_WORK and the capacities LC_P (units), LC_N (states),
+ * LC_NU (decision variables), LC_M1 (max(inputs, 1)) and LC_CW (cache key
+ * words), and every work array is then a static array of its capacity: no
+ * variable-length array, a stack frame that does not grow with the problem,
+ * and a workspace whose size is known at compile time (not reentrant).  The
+ * two Cholesky factors (the polish solve's and the KKT certificate's) share
+ * one static matrix: the solve's is dead once its point is certified.
  */
 #ifndef LURIE_POLISH_CORE_H
 #define LURIE_POLISH_CORE_H
 #include <math.h>
 #include <stdint.h>
 #include <stddef.h>
+
+/* LC_POLISH 0 compiles the layers, the Lipschitz exit and the a priori bound only
+ * (the C export's layers-only form, which carries no polish data). */
+#ifndef LC_POLISH
+#define LC_POLISH 1
+#endif
+
+#ifdef LC_STATIC_WORK
+#define LC_WORK(type, name, count, cap) static type name[cap]
+#if LC_POLISH
+static double lc_work_mat[LC_P * LC_P];
+#endif
+#define LC_WORK_MAT(name, count) double *const name = lc_work_mat
+#else
+#define LC_WORK(type, name, count, cap) type name[count]
+#define LC_WORK_MAT(name, count) double name[count]
+#endif
 
 typedef struct {
     int64_t N;        /* states */
@@ -64,6 +89,7 @@ static void lc_thr(const lc_weights *w, int n, int p, const double *x, double *l
     }
 }
 
+#if LC_POLISH
 static double lc_norm(const double *a, int k)
 {
     double s = 0;
@@ -76,7 +102,7 @@ static int lc_cache_bucket(const lc_dims *d, const lc_weights *w, const int8_t *
 {
     if (d->csize <= 0) return -1;
     const int W = d->cwords, p = d->p;
-    uint64_t key[W];
+    LC_WORK(uint64_t, key, W, LC_CW);
     for (int q = 0; q < W; q++) key[q] = 0;
     for (int i = 0; i < p; i++) {
         if (pat[i] > 0) key[(2 * i) / 64] |= (uint64_t)1 << ((2 * i) % 64);
@@ -202,7 +228,8 @@ static double lc_certify(const lc_dims *d, const lc_weights *w, const double *x,
                          const int8_t *pat, const double *lo, const double *hi, double *ufirst)
 {
     const int n = d->n, p = d->p, nu = d->nu, m = d->m;
-    double u[nu], r[nu];
+    LC_WORK(double, u, nu, LC_NU);
+    LC_WORK(double, r, nu, LC_NU);
     int bad = 0;
     for (int k = 0; k < nu; k++) {
         double a = 0;
@@ -229,7 +256,8 @@ static double lc_certify(const lc_dims *d, const lc_weights *w, const double *x,
     }
     if (bad) return INFINITY;  /* a wrong sign: the KKT certificate would fail too */
     const double un = lc_norm(u, nu), xn = lc_norm(x, n), gamma = d->gamma;
-    double comp = 0, ax[n];
+    double comp = 0;
+    LC_WORK(double, ax, n, LC_N);
     for (int i = 0; i < n; i++) ax[i] = fabs(x[i]);
     for (int q = 0; q < d->ng; q++) {   /* general units: slack with its rounding */
         const int i = w->gen[q];
@@ -293,9 +321,12 @@ static double lc_certify_kkt(const lc_dims *d, const lc_weights *w, const double
 {
     const int n = d->n, p = d->p, nu = d->nu;
     const double gamma = d->gamma;
-    int A[p], k = 0;
-    int8_t pt[p];
-    double gu[p], err[p], ax[n];
+    int k = 0;
+    LC_WORK(int, A, p, LC_P);
+    LC_WORK(int8_t, pt, p, LC_P);
+    LC_WORK(double, gu, p, LC_P);
+    LC_WORK(double, err, p, LC_P);
+    LC_WORK(double, ax, n, LC_N);
     for (int i = 0; i < n; i++) ax[i] = fabs(x[i]);
     for (int i = 0; i < p; i++) {
         pt[i] = pat ? pat[i] : (int8_t)((sig[i] > 0) - (sig[i] < 0));
@@ -318,7 +349,8 @@ static double lc_certify_kkt(const lc_dims *d, const lc_weights *w, const double
     }
     double e_sig = 0, e_u = rho_u;
     if (k > 0) {
-        double L[k * k], col[k];
+        LC_WORK_MAT(L, k * k);
+        LC_WORK(double, col, k, LC_P);
         for (int a = 0; a < k; a++) {   /* Cholesky of (I - D)_AA */
             for (int b = 0; b <= a; b++) {
                 double s = w->M[(size_t)A[a] * p + A[b]];
@@ -372,9 +404,14 @@ static int lc_polish(const lc_dims *d, const lc_weights *w, const double *x, con
                      int32_t *solves)
 {
     const int p = d->p;
-    int8_t pat[p], nxt[p];
-    int A[p];
-    double sig[p], t[p], L[p * p], y[p], uf[d->m > 0 ? d->m : 1];
+    LC_WORK(int8_t, pat, p, LC_P);
+    LC_WORK(int8_t, nxt, p, LC_P);
+    LC_WORK(int, A, p, LC_P);
+    LC_WORK(double, sig, p, LC_P);
+    LC_WORK(double, t, p, LC_P);
+    LC_WORK_MAT(L, p * p);
+    LC_WORK(double, y, p, LC_P);
+    LC_WORK(double, uf, d->m > 0 ? d->m : 1, LC_M1);
     for (int i = 0; i < p; i++) pat[i] = (int8_t)((v[i] > hi[i]) - (v[i] < lo[i]));
     if (d->psteps && lc_cache_law(d, w, x, pat, ufirst, bound)) {  /* a cached law, certified */
         (*solves)++;
@@ -462,6 +499,7 @@ static int lc_polish(const lc_dims *d, const lc_weights *w, const double *x, con
     }
     return 0;
 }
+#endif /* LC_POLISH */
 
 
 /* First move from unit activations sd (double), clipped onto the input bounds. */
@@ -487,17 +525,28 @@ static int lc_eval_one(const lc_dims *d, const lc_weights *w, const double *x, i
                        double *u, double *bound, int *polished, int32_t *solves)
 {
     const int n = d->n, p = d->p, depth = d->depth;
-    double lo[p], hi[p], z[p], zeta[p], v[p], vn[p], s[p];
-    int8_t last[p];
+    LC_WORK(double, lo, p, LC_P);
+    LC_WORK(double, hi, p, LC_P);
+    LC_WORK(double, z, p, LC_P);
+    LC_WORK(double, v, p, LC_P);
+    LC_WORK(double, vn, p, LC_P);
+    LC_WORK(double, s, p, LC_P);
+#if LC_POLISH
+    LC_WORK(double, zeta, p, LC_P);
+    LC_WORK(int8_t, last, p, LC_P);
+#endif
     lc_thr(w, n, p, x, lo, hi);
     for (int i = 0; i < p; i++) {
-        double a = w->c0d[i], b = w->z0[i];
+        double a = w->c0d[i];
         for (int k = 0; k < n; k++) a += x[k] * w->C1d[k * p + i];
-        for (int k = 0; k < n; k++) b += w->Zx[i * n + k] * x[k];
         z[i] = a;
-        zeta[i] = b;
         v[i] = 0;
+#if LC_POLISH
+        double b = w->z0[i];
+        for (int k = 0; k < n; k++) b += w->Zx[i * n + k] * x[k];
+        zeta[i] = b;
         last[i] = 2;
+#endif
     }
     *polished = 0;
     *solves = 0;
@@ -536,6 +585,7 @@ static int lc_eval_one(const lc_dims *d, const lc_weights *w, const double *x, i
             *bound = blip;
             return j;
         }
+#if LC_POLISH
         if (!cap && d->early && d->psteps && j >= d->pfirst && (j - d->pfirst) % d->pevery == 0) {
             int changed = 0;
             for (int i = 0; i < p; i++) {
@@ -548,6 +598,7 @@ static int lc_eval_one(const lc_dims *d, const lc_weights *w, const double *x, i
                 return j;
             }
         }
+#endif
         if (cap) break;
     }
     for (int i = 0; i < p; i++) {
@@ -559,14 +610,18 @@ static int lc_eval_one(const lc_dims *d, const lc_weights *w, const double *x, i
     if (!d->early && depth > 0) {   /* fixed depth: the a priori bound inside, a posteriori outside */
         b = (d->certified && inside) ? d->eb : blast;
     } else {                        /* the cap: the best of Lipschitz, a priori and gap bounds */
-        double ug[d->m > 0 ? d->m : 1];
+        LC_WORK(double, ug, d->m > 0 ? d->m : 1, LC_M1);
         b = blast;
         if (d->certified && inside && d->eb < b) b = d->eb;
+#if LC_POLISH
         const double bg = lc_certify(d, w, x, s, NULL, lo, hi, ug);
         if (bg < b) {
             b = bg;
             for (int k = 0; k < d->m; k++) u[k] = ug[k];
         }
+#else
+        (void)ug;
+#endif
     }
     *bound = b;
     return depth;

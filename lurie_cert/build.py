@@ -40,6 +40,7 @@ STRUCTURES = ("full", "diagonal", "scalar")  # the gains ``structure=`` allows
 # candidate is measured with the first; the best three with all of them.
 SCHEDULES = (PolishSchedule(1, 1, 8), PolishSchedule(1, 1, 4), PolishSchedule(2, 1, 8),
              PolishSchedule(4, 1, 8), PolishSchedule(8, 2, 8), PolishSchedule(16, 4, 8))
+OBJECTIVES = ("mean", "worst-case")
 _SIMD = 4  # a layer runs over SIMD lanes of states; the polish is scalar
 
 
@@ -250,6 +251,17 @@ def _work(net, K, schedule_result, problem_sizes):
                  + np.mean(schedule_result.solves) * solve)
 
 
+def _worst_work(row, built, problem_sizes):
+    """Certified worst-case multiply-adds per state (the cost model of _work): every layer to the
+    depth, and every polish attempt the schedule allows with its every step solved, all units active."""
+    p, nu, n = problem_sizes
+    sched = built.polish
+    calls = len(range(sched.first, built.depth, sched.every)) if sched.steps else 0
+    per_call = sched.steps + (1 if built.cache is not None else 0)
+    solve = p ** 3 / 6 + nu * nu + nu * (n + p)
+    return float(built.depth * row["layer_cost"] + calls * per_call * solve)
+
+
 _MEASURE_CAP = 4096  # layers run on the samples to measure a network without a certificate
 
 
@@ -361,7 +373,7 @@ def soft_violation_bound(problem, weight, box_lo, box_hi) -> tuple[float, dict]:
 
 def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling="auto",
                   structure="full", check_samples=2000, cache_samples=None, seed=0,
-                  soft=None, progress=None) -> BuildResult:
+                  soft=None, objective="mean", progress=None) -> BuildResult:
     """Build a network with a certified depth and the cheapest measured work; raise if it cannot.
 
     Parameters
@@ -390,6 +402,12 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
         cache (:class:`lurie_cert.polish.ActiveSetCache`; default
         ``5 * check_samples``, 0 for no cache).  The work is measured on the
         check states, which the cache has not seen.
+    objective : {"mean", "worst-case"}
+        ``"mean"``: the least measured mean work among the candidates whose
+        certified layer count (depth x layer cost) is within twice the
+        smallest; ``"worst-case"``: the least certified worst-case work,
+        depth x layer cost plus every polish attempt the schedule allows
+        (no polish is a candidate too), then the least mean work.
     progress : callable, optional
         Called with one-line strings (the CLI prints them on stderr).
 
@@ -403,6 +421,8 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     from .polish import ActiveSetCache, unit_pattern
 
     _check_options(formulation, scaling, structure)
+    if objective not in OBJECTIVES:
+        raise InputError(f"objective must be one of {', '.join(OBJECTIVES)}, found {objective!r}")
     say = progress or (lambda s: None)
     box_lo = np.asarray(box_lo, float).reshape(-1)
     box_hi = np.asarray(box_hi, float).reshape(-1)
@@ -500,25 +520,40 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     if not ok_rows:
         raise NotCertifiable("no candidate gain has a verified certificate that meets the tolerance "
                              "on every sampled state")
-    # A real-time budget is sized by the certified worst case (depth x layer cost): keep the
-    # candidates within twice the smallest one, then the least measured work among them.
-    worst = min(r[0]["depth"] * r[0]["layer_cost"] for r in ok_rows)
-    near = [r for r in ok_rows if r[0]["depth"] * r[0]["layer_cost"] <= 2.0 * worst]
-    best = min(near, key=lambda r: (r[0]["work"], r[0]["depth"] * r[0]["layer_cost"]))
+    if objective == "worst-case":  # the polish only adds to the worst case: no polish is a candidate
+        for info, base, _ in bases:
+            measure(info, base, {1: None}, PolishSchedule(1, 1, 0))  # and no cache
+    for r in ok_rows:
+        r[0]["worst_work"] = _worst_work(r[0], r[1], (r[1].net.n_units, qp.nu, qp.n))
+    if objective == "worst-case":
+        best = min(ok_rows, key=lambda r: (r[0]["worst_work"], r[0]["work"]))
+    else:
+        # keep the candidates within twice the smallest certified layer count, then the least
+        # measured work among them
+        worst = min(r[0]["depth"] * r[0]["layer_cost"] for r in ok_rows)
+        near = [r for r in ok_rows if r[0]["depth"] * r[0]["layer_cost"] <= 2.0 * worst]
+        best = min(near, key=lambda r: (r[0]["work"], r[0]["depth"] * r[0]["layer_cost"]))
     least = min(r[0]["work"] for r in ok_rows)
     row, built, res, err = best
     res = evaluate_batch(built, X)  # the chosen network on every sampled state and vertex
     err = np.abs(res.U - U_star).max(axis=1)
     fastest = min((r for r in rows if r.get("certified")), key=lambda r: r["rate"])
-    why = (f"the least measured work on the sampled states ({row['work']:.0f} multiply-adds per state; "
-           f"{least:.0f} for the cheapest candidate of any worst case) among the candidates whose "
-           f"certified worst case is within twice the smallest ({row['depth']} layers here; cost model: "
-           f"layers x units^2 (x2 for K != 0) / {_SIMD} SIMD lanes + solves x ((units/2)^3/6 + nu^2 + "
-           f"nu (n + units)))")
+    if objective == "worst-case":
+        why = (f"the least certified worst-case work ({row['worst_work']:.0f} multiply-adds per state: "
+               f"{row['depth']} layers and every polish attempt of its schedule, {row['schedule']}), then the "
+               f"least measured work ({row['work']:.0f}; {least:.0f} for the cheapest candidate); cost model: "
+               f"layers x units^2 (x2 for K != 0) / {_SIMD} SIMD lanes + solves x (units^3/6 + nu^2 + "
+               f"nu (n + units)) in the worst case, (units/2)^3/6 in place of units^3/6 on average")
+    else:
+        why = (f"the least measured work on the sampled states ({row['work']:.0f} multiply-adds per state; "
+               f"{least:.0f} for the cheapest candidate of any worst case) among the candidates whose "
+               f"certified worst case is within twice the smallest ({row['depth']} layers here; cost model: "
+               f"layers x units^2 (x2 for K != 0) / {_SIMD} SIMD lanes + solves x ((units/2)^3/6 + nu^2 + "
+               f"nu (n + units)))")
     if fastest["rate"] < row["rate"] - 1e-12:
         why += (f"; the fastest certified rate {fastest['rate']:.4g} ({fastest['scaling']}, gain "
                 f"{fastest['gain']}) needs more work")
-    chosen = {**row, "why": why}
+    chosen = {**row, "why": why, "objective": objective}
     built = replace(built, provenance={"built_by": "lurie-cert build", "chosen": row,
                                        "samples": int(X.shape[0]), "cache_samples": n_cache,
                                        "seed": int(seed), "structure": structure})
@@ -529,11 +564,11 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     if not (check["unsound"] == 0 and err.max() <= tol):
         raise NotCertifiable(f"internal check failed: the network misses the tolerance at a sampled "
                              f"state (error {err.max():.3g}, tol {tol:.3g}); refusing to build")
-    extra = {}
+    extra = {"objective": objective}
     if soft_info is not None:
         U_hard = np.asarray(solve_exact(hard, X, raise_infeasible=True).u)[:, : qp.m]
         soft_info["first_move_soft_vs_hard_max"] = float(np.abs(U_star - U_hard).max())
         soft_info["first_move_soft_vs_hard_note"] = "measured on the sampled states"
         built = replace(built, provenance={**built.provenance, "soft": soft_info})
-        extra = {"soft": soft_info}
+        extra["soft"] = soft_info
     return BuildResult(built, chosen, tuple(rows), check, extra=extra)

@@ -23,13 +23,15 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
 
-__all__ = ["c_source", "export_c", "onnx_model", "export_onnx", "certificate_lines", "FORMATS"]
+__all__ = ["c_source", "c_export", "CExport", "export_c", "write_c", "mean_work", "onnx_model", "export_onnx",
+           "certificate_lines", "FORMATS", "DTYPES", "DEFAULT_MAX_BYTES"]
 
 FORMATS = ("c", "onnx")
 
@@ -39,7 +41,7 @@ def _first_rows(built):
     return np.asarray(net.Yf)[: net.m], np.asarray(net.Wf)[: net.m]
 
 
-def certificate_lines(built) -> list[str]:
+def certificate_lines(built, *, dtype="float64") -> list[str]:
     """Human-readable claim of a network, one fact per line (every entry re-verified on load)."""
     net = built.net
     region = ", ".join(f"[{a:.17g}, {b:.17g}]" for a, b in zip(built.region_lo, built.region_hi))
@@ -66,6 +68,10 @@ def certificate_lines(built) -> list[str]:
             f"{built.depth} layers was met on sampled states of {region}, it is not a bound",
             f"tolerance: {built.tol:.17g} on |u - u*|_inf (first move), certified per state at run time",
         ]
+    if dtype == "float32":
+        lines.append("float32: layers in single precision; the exit bound adds a bound on the float32 "
+                     "rounding of the last layer and of the output (no a priori bound, no polish)")
+        return lines
     sched = built.polish
     lines.append(f"verified polish: from layer {sched.first}, every {sched.every}, up to {sched.steps} "
                  "active-set solves; a point is accepted only with its duality-gap bound <= the tolerance"
@@ -76,6 +82,25 @@ def certificate_lines(built) -> list[str]:
 # --------------------------------------------------------------------------
 # C
 # --------------------------------------------------------------------------
+
+#: The default footprint budget of the C export: code plus constant data, in bytes.  A quarter
+#: of a megabyte is half the flash of the smallest controllers that run an MPC of this size
+#: (0.5 to 2 MB on Cortex-M4F/M7 parts), leaving the other half to the application.
+DEFAULT_MAX_BYTES = 262_144
+
+DTYPES = ("float64", "float32")
+
+# Upper estimates of the machine code (with the two descriptor structs) of each form of the
+# export, in bytes; tests compile every form with gcc -Os on this machine and check them.
+_CODE_BYTES = {"polish": 24_576, "layers": 6_144, "float32": 8_192}
+# Stack: no variable-length array and no recursion, every work array static, so a frame holds
+# scalars and spilled registers only; this allowance per frame of the deepest call chain is
+# checked against gcc -fstack-usage at -O0, -O2 and -Os by the tests.
+_FRAME_BYTES = 512
+_CHAIN = {"polish": 6, "layers": 3, "float32": 2}  # entry, lc_eval_one, lc_polish, lc_certify, ...
+
+_U32 = 2.0 ** -24  # unit roundoff of IEEE single precision
+
 
 def _g(v):
     v = float(v)
@@ -89,14 +114,59 @@ def _g(v):
     return s
 
 
+def _f(v):
+    """A float32 literal (the value is already a float32: %.9g round-trips it)."""
+    v = np.float32(v)
+    if np.isposinf(v):
+        return "INFINITY"
+    if np.isneginf(v):
+        return "-INFINITY"
+    s = "%.9g" % float(v)
+    if not any(ch in s for ch in ".eEn"):
+        s += ".0"
+    return s + "f"
+
+
+def _up32(v):
+    """The smallest float32 >= v (v a nonnegative double): constants of a bound round up."""
+    v = float(v)
+    f = np.float32(v)
+    if float(f) < v:
+        f = np.nextafter(f, np.float32(np.inf))
+    return f
+
+
+def _gamma32(k):
+    return k * _U32 / (1 - k * _U32)
+
+
+_CTYPE_BYTES = {"double": 8, "float": 4, "int32_t": 4, "int64_t": 8, "uint64_t": 8, "int8_t": 1}
+
+
 def _c_array(name, a, ctype="double"):
     a = np.asarray(a).reshape(-1)
-    fmt = _g if ctype == "double" else ((lambda v: f"{int(v)}ULL") if ctype == "uint64_t"
-                                        else (lambda v: str(int(v))))
+    fmt = {"double": _g, "float": _f, "uint64_t": lambda v: f"{int(v)}ULL"}.get(ctype, lambda v: str(int(v)))
     if a.size == 0:
         a = np.zeros(1)
     body = ",\n    ".join(", ".join(fmt(v) for v in a[i:i + 8]) for i in range(0, a.size, 8))
     return f"static const {ctype} {name}[{a.size}] = {{\n    {body}\n}};"
+
+
+def _array_bytes(arrays):
+    return sum(max(1, np.asarray(a).size) * _CTYPE_BYTES[ct] for ct, a in arrays.values())
+
+
+def _dedupe(fields):
+    """``{field: (ctype, array)}`` -> (arrays to emit, {field: emitted name}): equal arrays are emitted once."""
+    seen, emit, names = {}, {}, {}
+    for k, (ct, a) in fields.items():
+        a = np.ascontiguousarray(np.asarray(a).reshape(-1))
+        key = (ct, a.size, a.tobytes())
+        if key not in seen:
+            seen[key] = f"ln_{k}"
+            emit[f"ln_{k}"] = (ct, a)
+        names[k] = seen[key]
+    return emit, names
 
 
 def _c_arrays(built):
@@ -114,35 +184,240 @@ def _c_arrays(built):
         "WfT": np.asarray(net.Wf).T, "M": pol.M, "D": net.D, "Zx": net.Zx, "z0": net.z0, "H": pol.H,
         "F": pol.F, "g": pol.g, "gnorm": pol.gnorm, "loxa": pol.lox_abs, "hixa": pol.hix_abs,
         "snap_hi": pol.snap_hi, "snap_lo": pol.snap_lo, "var_lo": pol.var_lo, "var_hi": pol.var_hi,
-        "first_lo": pol.first_lo, "first_hi": pol.first_hi, "LH": pol.LH, "sqrt_Mii": pol.sqrt_Mii, "region_lo": built.region_lo,
-        "region_hi": built.region_hi,
+        "first_lo": pol.first_lo, "first_hi": pol.first_hi, "LH": pol.LH, "sqrt_Mii": pol.sqrt_Mii,
     }
     i32 = {"var": pol.var, "gen": pol.gen if pol.gen.size else np.zeros(1), "has_lower": pol.has_lower}
     other = {}  # the active-set cache (lurie_cert.polish.ActiveSetCache.c_tables)
+    dims = {"cwords": 1, "csize": 0, "cper": 0}
     if built.cache is not None:
         t = built.cache.c_tables()
         f64["claw"] = t["claw"]
         f64["ccert"] = t["ccert"]
         i32.update(ctable=t["ctable"], clists=t["clists"])
         other = {"ckeys": ("uint64_t", t["ckeys"]), "csets": ("int8_t", t["csets"]),
-                 "claw_off": ("int64_t", t["claw_off"]), "ccert_off": ("int64_t", t["ccert_off"]), "cdims": (int(t["cwords"]), int(t["csize"]),
-                                                                  int(t["cper"]))}
-    return const, pol, f64, i32, other
+                 "claw_off": ("int64_t", t["claw_off"]), "ccert_off": ("int64_t", t["ccert_off"])}
+        dims = {"cwords": int(t["cwords"]), "csize": int(t["csize"]), "cper": int(t["cper"])}
+    fields = {**{k: ("double", v) for k, v in f64.items()}, **{k: ("int32_t", v) for k, v in i32.items()},
+              **other}
+    return const, pol, fields, dims
 
 
-def c_source(built) -> tuple[str, str, str]:
-    """``(header, source, core)`` text of the C export (``core`` is ``lurie_polish_core.h``)."""
+def _layers_arrays(built):
+    """The arrays of the layers-only form: layers, Lipschitz exit, thresholds, the first move."""
+    from .fasteval import _constants
+
+    const = _constants(built)
     net = built.net
-    n, m, p = net.n, net.m, net.n_units
-    const, pol, f64, i32, other = _c_arrays(built)
-    cwords, csize, cper = other.pop("cdims", (1, 0, 0))
-    sched = built.polish
-    comment = "\n".join(" * " + line for line in certificate_lines(built))
-    header = f"""/* lurie_net.h: unrolled MPC network, exported by lurie-cert.
+    p, m = net.n_units, net.m
+    Ld = const["L"] if built.certified else np.eye(p)
+    from .polish import Polisher
+
+    pol = Polisher(net)
+    kzero = bool(const["kzero"])
+    fields = {"A1d": np.zeros(1) if kzero else const["A1"], "B1d": const["B1"], "C1d": const["C1"],
+              "c0d": const["c0"], "Ld": Ld, "lo0": net.lo0, "lox": net.lox, "hi0": net.hi0, "hix": net.hix,
+              "Yf": np.asarray(net.Yf)[:m], "WfT": np.asarray(net.Wf)[:m].T,
+              "first_lo": pol.first_lo, "first_hi": pol.first_hi}
+    return const, pol, {k: ("double", v) for k, v in fields.items()}
+
+
+# ---- worst case, counted from the loops of _polish_core.h (floating-point operations) -----
+
+def _polish_calls(built):
+    """Layers at which lc_eval_one may call the polish: from ``first``, every ``every``, before the cap."""
+    s = built.polish
+    if not s.steps:
+        return 0
+    return len(range(s.first, built.depth, s.every)) if s.first < built.depth else 0
+
+
+def _layer_flops(p, kzero, lipschitz):
+    f = p + 2 * p * p + (0 if kzero else 2 * p * p)  # dead zone, B1 (and A1) products
+    if lipschitz:
+        f += 3 * p * (p + 1) // 2 + 2 * p + 2  # ||L' d||: triangular product, squares, sqrt
+    return f
+
+
+def _output_flops(n, p, m):
+    return p + m * (2 * n + 2 * p + 1)
+
+
+def _certify_flops(n, p, nu, m, ng):
+    """lc_certify then lc_certify_kkt with every unit active (the largest active set)."""
+    base = (2 * nu * n + 2 * p * nu + m + ng * (2 * nu + 4 * n + 12) + 2 * nu + 2 * n + 2
+            + 2 * nu * nu + 2 * nu * n + 2 * p * nu + 2 * p + 3 + nu * (nu + 3) + 12)
+    chol = p * (p + 1) * (2 * p + 1) // 6 + p * (p + 1)
+    kkt = n + p * (2 * nu + 4 * n + 6) + chol + p * (p + 1) * (p + 2) // 2 + p + 8 + 4 * p + 4 * p
+    return base + kkt
+
+
+def _solve_flops(p):
+    chol = p * (p + 1) * (2 * p + 1) // 6 + p * (p + 1)
+    return 8 * p + chol + 2 * p * (p + 1) + 2 * p * p + p  # thresholds, factor, two solves, next set
+
+
+def _law_flops(n, m, k, q):
+    return 2 * n + 2 + k * (2 * n + 6) + q * (2 * n + 6) + m * (2 * n + 5) + 4
+
+
+def _wcet_polish(built, dims, tables):
+    net, pol = built.net, None
+    n, p, m = net.n, net.n_units, net.m
+    from .polish import Polisher
+
+    pol = Polisher(net)
+    nu, ng = pol.H.shape[0], int(pol.gen.size)
+    kzero = not np.any(built.gain)
+    depth = int(built.depth)
+    certify = _certify_flops(n, p, nu, m, ng)
+    calls = _polish_calls(built)
+    steps = built.polish.steps
+    per_call = steps * (_solve_flops(p) + certify)
+    solves_per_call = steps
+    if tables is not None:  # the cache: every set of a bucket tried, each by its law, then located
+        cper = dims["cper"]
+        ccert, coff = tables["ccert"], tables["ccert_off"]
+        law = max(_law_flops(n, m, int(ccert[o + 1]), int(ccert[o])) for o in coff) if coff.size else 0
+        loc = 2 * p * (n + 1) + p * (2 * n + 2)
+        per_call += 4 * p * dims["cwords"] + cper * (law + loc) + certify
+        solves_per_call += 1
+    flops = (8 * p * n + depth * (_layer_flops(p, kzero, built.certified) + p)
+             + calls * (p + per_call) + 2 * _output_flops(n, p, m) + certify)
+    return {"layers": depth, "solves": calls * solves_per_call, "flops": int(flops)}
+
+
+def _wcet_layers(built):
+    net = built.net
+    n, p, m = net.n, net.n_units, net.m
+    kzero = not np.any(built.gain)
+    depth = int(built.depth)
+    flops = 4 * p * n + 2 * p * n + depth * _layer_flops(p, kzero, built.certified) + _output_flops(n, p, m)
+    return {"layers": depth, "solves": 0, "flops": int(flops)}
+
+
+def _wcet_float32(built):
+    net = built.net
+    n, p, m = net.n, net.n_units, net.m
+    kzero = not np.any(built.gain)
+    depth = int(built.depth)
+    check = (4 if kzero else 6) * p * p + 6 * p + 2 * _output_flops(n, p, m) + 4 * m * p + 24
+    per_state = 8 * p * n + 2 * p * p + 4 * p + 2 * m * p
+    flops = per_state + depth * (_layer_flops(p, kzero, True) + 2 * p + check)
+    return {"layers": depth, "solves": 0, "flops": int(flops)}
+
+
+# ---- the active-set cache under a budget ------------------------------------------------------
+
+def _cache_prefix(cache, net, k):
+    """The cache of the first ``k`` sets (most frequent first, as build writes them), or None."""
+    from .polish import ActiveSetCache
+
+    if cache is None or k <= 0:
+        return None
+    if k >= cache.n_sets:
+        return cache
+    lists = np.asarray(cache.lists)
+    rows = []
+    for row in lists:
+        kept = [int(s) for s in row if 0 <= s < k]
+        rows.append(kept)
+    keep = [i for i, r in enumerate(rows) if r]
+    if not keep:
+        return None
+    width = max(len(rows[i]) for i in keep)
+    new = np.full((len(keep), width), -1, dtype=np.int64)
+    for j, i in enumerate(keep):
+        new[j, :len(rows[i])] = rows[i]
+    return ActiveSetCache(net, np.asarray(cache.sets)[:k], np.asarray(cache.keys)[keep], new)
+
+
+def _cache_bytes(cache, tables, k):
+    """Bytes of the cache tables of the first ``k`` sets (computed from the full tables, no rebuild)."""
+    if k <= 0:
+        return 0
+    lists = np.asarray(cache.lists)
+    inside = (lists >= 0) & (lists < k)
+    widths = inside.sum(axis=1)
+    buckets = int(np.count_nonzero(widths))
+    if buckets == 0:
+        return 0
+    T = 1
+    while T < 2 * buckets:
+        T *= 2
+    coff, loff = tables["ccert_off"], tables["claw_off"]
+    cend = coff[k] if k < coff.size else tables["ccert"].size
+    p = cache.sets.shape[1]
+    return int(8 * loff[k] + 8 * cend + 8 * buckets * tables["cwords"] + 4 * T + 4 * buckets * int(widths.max())
+               + p * k + 8 * k + 8 * k)
+
+
+# ---- the export -------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class CExport:
+    """A C export: its files' text and what it costs.
+
+    ``form``: ``"polish"`` (layers, Lipschitz exit, verified polish and the
+    cached sets that fit), ``"layers"`` (layers, Lipschitz exit and the a
+    priori bound only: the polish's data did not fit the budget) or
+    ``"float32"`` (layers in single precision, the exit bound with the
+    float32 rounding).  Sizes in bytes: ``data_bytes`` is exact (the
+    constant arrays), ``code_bytes`` an upper estimate (checked with
+    gcc -Os on x86-64), ``workspace_bytes`` the static work arrays (RAM,
+    not counted in the budget), ``stack_bytes`` an allowance for the
+    deepest call chain (no variable-length array, no recursion).
+    ``wcet``: the most ``layers``, ``solves`` and ``flops`` one call can
+    take, counted from the code's loops.
+    """
+
+    header: str
+    source: str
+    core: str | None
+    form: str
+    dtype: str
+    max_bytes: int | None
+    code_bytes: int
+    data_bytes: int
+    workspace_bytes: int
+    stack_bytes: int
+    wcet: dict
+    cached_sets: int
+    cache_sets_available: int
+
+    @property
+    def footprint_bytes(self) -> int:
+        return self.code_bytes + self.data_bytes
+
+    def to_json(self) -> dict:
+        return {"form": self.form, "dtype": self.dtype, "max_bytes": self.max_bytes,
+                "code_bytes": self.code_bytes, "data_bytes": self.data_bytes,
+                "footprint_bytes": self.footprint_bytes, "workspace_bytes": self.workspace_bytes,
+                "stack_bytes": self.stack_bytes, "wcet": dict(self.wcet), "cached_sets": self.cached_sets,
+                "cache_sets_available": self.cache_sets_available,
+                "sizes_note": "data exact; code an upper estimate for gcc -Os (checked on x86-64); "
+                              "stack an allowance per frame of the deepest call chain (checked against "
+                              "gcc -fstack-usage); workspace: static RAM, outside the budget"}
+
+
+def _workspace(form, p, n, nu, m, cwords):
+    if form == "float32":
+        return 4 * (9 * p + 2 * m)
+    if form == "layers":
+        return 8 * 7 * p + p
+    # lc_eval_one 7 p doubles + p; lc_polish 5 p + p^2 + m; lc_certify 2 nu + n; kkt 3 p + n; cache key
+    return (8 * (7 * p + 5 * p + p * p + max(m, 1) + 2 * nu + n + 3 * p + n + max(m, 1))
+            + 4 * 2 * p + p * 4 + 8 * max(cwords, 1))
+
+
+def _header(built, form, dtype, m, n, p, sizes, wcet, note):
+    comment = "\n".join(" * " + line for line in certificate_lines(built, dtype=dtype))
+    real = "float" if dtype == "float32" else "double"
+    return f"""/* lurie_net.h: unrolled MPC network, exported by lurie-cert.
  *
 {comment}
  *
- * Entry points (no dynamic memory, no dependency but libm; C99):
+ * Entry points (no dynamic memory, no variable-length array, no recursion, no
+ * dependency but libm; C99; not reentrant: the work arrays are static):
  *   lurie_net_control(x, u)           first control move u[{m}] at state x[{n}]
  *   lurie_net_evaluate(x, u, bound)   the same; returns the status below and, if
  *                                     bound != NULL, the certified bound on
@@ -151,27 +426,43 @@ def c_source(built) -> tuple[str, str, str]:
  * LURIE_NET_POLISHED (certified exact by the verified polish), or
  * LURIE_NET_UNCERTIFIED (no bound within the tolerance at the cap: fall back to an
  * exact QP solve of your own; u is then the network's output, inside the input bounds).
+ *
+ * Form: {form}; {note}
+ * Footprint (bytes): code <= {sizes['code']} (estimate, gcc -Os), constant data {sizes['data']}
+ * (exact), static workspace {sizes['workspace']} (RAM), stack <= {sizes['stack']}.
+ * Worst case per call (counted from the code's loops): {wcet['layers']} layers,
+ * {wcet['solves']} active-set solves, {wcet['flops']} floating-point operations.
  */
 #ifndef LURIE_NET_H
 #define LURIE_NET_H
 
+#define LURIE_NET_REAL {real}
 #define LURIE_NET_N {n}
 #define LURIE_NET_M {m}
 #define LURIE_NET_UNITS {p}
 #define LURIE_NET_DEPTH {built.depth}
-#define LURIE_NET_TOL {_g(built.tol)}
+#define LURIE_NET_TOL {_f(built.tol) if dtype == "float32" else _g(built.tol)}
 
 #define LURIE_NET_CERTIFIED 0
 #define LURIE_NET_POLISHED 1
 #define LURIE_NET_UNCERTIFIED 2
 
+#define LURIE_NET_WCET_LAYERS {wcet['layers']}
+#define LURIE_NET_WCET_SOLVES {wcet['solves']}
+#define LURIE_NET_WCET_FLOPS {wcet['flops']}L
+#define LURIE_NET_STACK_BYTES {sizes['stack']}
+#define LURIE_NET_CODE_BYTES {sizes['code']}
+#define LURIE_NET_DATA_BYTES {sizes['data']}
+#define LURIE_NET_WORKSPACE_BYTES {sizes['workspace']}
+
 #ifdef __cplusplus
 extern "C" {{
 #endif
 
-void lurie_net_control(const double *x, double *u);
-int lurie_net_evaluate(const double *x, double *u, double *bound);
+void lurie_net_control(const LURIE_NET_REAL *x, LURIE_NET_REAL *u);
+int lurie_net_evaluate(const LURIE_NET_REAL *x, LURIE_NET_REAL *u, LURIE_NET_REAL *bound);
 int lurie_net_layers(void);
+int lurie_net_solves(void);
 
 #ifdef __cplusplus
 }}
@@ -179,13 +470,28 @@ int lurie_net_layers(void);
 
 #endif /* LURIE_NET_H */
 """
-    arrays = [_c_array(f"ln_{k}", v) for k, v in f64.items()]
-    arrays += [_c_array(f"ln_{k}", v, "int32_t") for k, v in i32.items()]
-    arrays += [_c_array(f"ln_{k}", v, ct) for k, (ct, v) in other.items()]
-    nH, nF, nG = pol.norms
-    fields = ", ".join(f".{k} = ln_{k}" for k in f64 if not k.startswith("region"))
-    fields += ", " + ", ".join(f".{k} = ln_{k}" for k in [*i32, *other])
-    source = f"""/* lurie_net.c: unrolled MPC network, exported by lurie-cert.
+
+
+def _core_source(built, form, pol, const, names, emit, dims, n, m, p):
+    comment = "\n".join(" * " + line for line in certificate_lines(built))
+    sched = built.polish
+    polish = form == "polish"
+    nu = pol.H.shape[0] if polish else m
+    arrays = "\n".join(_c_array(name, a, ct) for name, (ct, a) in emit.items())
+    fields = ", ".join(f".{k} = {v}" for k, v in names.items())
+    if polish:
+        nH, nF, nG = pol.norms
+        pconst = (f".inv_sqrt_lam = {_g(pol.inv_sqrt_lam)}, .h_first = {_g(pol.h_first)}, "
+                  f".gamma = {_g(pol.gamma)}, .nH = {_g(nH)}, .nF = {_g(nF)}, .nG = {_g(nG)}, "
+                  f".tri_fac = {_g(pol.tri_fac)}, .dM = {_g(pol.dM)}, .lam_max_M = {_g(pol.lam_max_M)},")
+        ng = int(pol.gen.size)
+    else:
+        pconst, ng = "", 0
+    defines = (f"#define LC_STATIC_WORK 1\n#define LC_P {p}\n#define LC_N {n}\n#define LC_NU {nu}\n"
+               f"#define LC_M1 {max(m, 1)}\n#define LC_CW {max(dims['cwords'], 1)}\n"
+               f"#define LC_POLISH {1 if polish else 0}")
+    region = (_c_array("ln_region_lo", built.region_lo) + "\n" + _c_array("ln_region_hi", built.region_hi))
+    return f"""/* lurie_net.c: unrolled MPC network, exported by lurie-cert.
  *
 {comment}
  *
@@ -199,37 +505,39 @@ int lurie_net_layers(void);
 #include <stddef.h>
 #include <stdint.h>
 #include "lurie_net.h"
+{defines}
 #include "lurie_polish_core.h"
 
 #ifndef LURIE_NET_EARLY_EXIT
 #define LURIE_NET_EARLY_EXIT 1
 #endif
 
-{chr(10).join(arrays)}
+{arrays}
+{region}
 
 static const lc_weights ln_w = {{{fields}}};
 
+static const lc_dims ln_d = {{
+    .N = 1, .n = {n}, .p = {p}, .m = {m}, .nu = {nu}, .ng = {ng},
+    .depth = {int(built.depth)}, .early = LURIE_NET_EARLY_EXIT, .kzero = {int(const["kzero"])},
+    .const_thr = {int(const["const_thr"])}, .certified = {int(built.certified)},
+    .pfirst = {sched.first}, .pevery = {sched.every}, .psteps = LURIE_NET_EARLY_EXIT ? {sched.steps if polish else 0} : 0,
+    .factor = {_g(const["factor"])}, .factor1 = {_g(const["factor1"])}, .tol = {_g(built.tol)},
+    .eb = {_g(built.error_bound if built.certified else np.inf)}, .cheap = 0.0, {pconst}
+    .cwords = {dims['cwords']}, .csize = {dims['csize']}, .cper = {dims['cper']}}};
+
 static int ln_last_layers = 0;
+static int ln_last_solves = 0;
 
 int lurie_net_evaluate(const double *x, double *u, double *bound)
 {{
-    const lc_dims d = {{
-        .N = 1, .n = {n}, .p = {p}, .m = {m}, .nu = {pol.H.shape[0]}, .ng = {int(pol.gen.size)},
-        .depth = {int(built.depth)}, .early = LURIE_NET_EARLY_EXIT, .kzero = {int(const["kzero"])},
-        .const_thr = {int(const["const_thr"])}, .certified = {int(built.certified)},
-        .pfirst = {sched.first}, .pevery = {sched.every}, .psteps = LURIE_NET_EARLY_EXIT ? {sched.steps} : 0,
-        .factor = {_g(const["factor"])}, .factor1 = {_g(const["factor1"])}, .tol = {_g(built.tol)},
-        .eb = {_g(built.error_bound if built.certified else np.inf)}, .cheap = 0.0,
-        .inv_sqrt_lam = {_g(pol.inv_sqrt_lam)}, .h_first = {_g(pol.h_first)}, .gamma = {_g(pol.gamma)},
-        .nH = {_g(nH)}, .nF = {_g(nF)}, .nG = {_g(nG)}, .tri_fac = {_g(pol.tri_fac)},
-        .dM = {_g(pol.dM)}, .lam_max_M = {_g(pol.lam_max_M)},
-        .cwords = {cwords}, .csize = {csize}, .cper = {cper}}};
     double b = INFINITY;
     int inside = 1, polished = 0, k;
     int32_t solves = 0;
     for (k = 0; k < {n}; k++)
         if (!(x[k] >= ln_region_lo[k] - 1e-12 && x[k] <= ln_region_hi[k] + 1e-12)) inside = 0;
-    ln_last_layers = lc_eval_one(&d, &ln_w, x, inside, u, &b, &polished, &solves);
+    ln_last_layers = lc_eval_one(&ln_d, &ln_w, x, inside, u, &b, &polished, &solves);
+    ln_last_solves = (int)solves;
     if (bound != NULL) *bound = b;
     if (polished) return LURIE_NET_POLISHED;
     return b <= {_g(built.tol)} ? LURIE_NET_CERTIFIED : LURIE_NET_UNCERTIFIED;
@@ -240,13 +548,396 @@ int lurie_net_layers(void)
     return ln_last_layers;
 }}
 
+int lurie_net_solves(void)
+{{
+    return ln_last_solves;
+}}
+
 void lurie_net_control(const double *x, double *u)
 {{
     (void)lurie_net_evaluate(x, u, NULL);
 }}
 """
-    core = (Path(__file__).with_name("_polish_core.h")).read_text()
-    return header, source, core
+
+
+def _float32_constants(built, const, pol):
+    """The float32 bound's constants (docs/design-notes.md, 'The float32 export'), rounded up."""
+    net = built.net
+    n, p, m = net.n, net.n_units, net.m
+    u = _U32
+    P = 0.5 * (np.asarray(built.P) + np.asarray(built.P).T)
+    L = np.linalg.cholesky(P)
+    ln = float(np.sqrt(np.linalg.eigvalsh(P)[-1])) * (1 + 1e-9)      # ||L||_2
+    kappa = float(np.linalg.norm(np.abs(L), 2)) * (1 + 1e-9)        # || |L| ||_2
+    g_sum = _gamma32(p + 3)                                         # a float sum of squares, then sqrt
+    bounds = np.r_[pol.first_lo, pol.first_hi]
+    fin = np.abs(bounds[np.isfinite(bounds)])
+    infl = 1 + 2 * _gamma32(2 * p + 2 * n + 8)  # a nonnegative float sum of k terms is >= (1 - gamma_k) x exact
+    return {
+        "FACTOR": _up32(const["factor"] * (1 + 1e-12)),
+        "FACTOR1LN": _up32(const["factor1"] * ln * (1 + 1e-12)),
+        "DP_N": _up32(1 + g_sum + 1e-12),
+        "DP_D": _up32((_gamma32(p + 2) * kappa + 2 * u * ln) * (1 + g_sum) * (1 + 1e-12)),
+        "E_SUM": _up32((_gamma32(2 * p + 4) + 2 * u) * infl * (1 + g_sum)),
+        "E_CONST": _up32(infl * (1 + g_sum)),
+        "G_Z": _up32(_gamma32(n + 3) * infl),
+        "G_T": _up32(_gamma32(n + 3) * infl),
+        "G_OUT": _up32((_gamma32(n + p + 3) + 2 * u) * infl),
+        "O_CONST": _up32(infl),
+        "CLIP": _up32(u * (float(fin.max()) if fin.size else 0.0) * 2),
+        "FINAL": _up32(1 + 16 * u),
+        "TOL": np.float32(built.tol) if float(np.float32(built.tol)) <= built.tol
+        else np.nextafter(np.float32(built.tol), np.float32(0)),
+    }
+
+
+def _float32_source(built, const, pol, n, m, p):
+    """lurie_net.c of the float32 form: float throughout, no polish, the exit bound with its rounding."""
+    comment = "\n".join(" * " + line for line in certificate_lines(built, dtype="float32"))
+    net = built.net
+    kzero = bool(const["kzero"])
+    f32 = lambda a: np.asarray(a, dtype=np.float64).astype(np.float32)  # noqa: E731
+    fields = {"B1": const["B1"], "C1": const["C1"], "c0": const["c0"], "L": const["L"],
+              "lo0": net.lo0, "lox": net.lox, "hi0": net.hi0, "hix": net.hix,
+              "Yf": np.asarray(net.Yf)[:m], "WfT": np.asarray(net.Wf)[:m].T,
+              "first_lo": pol.first_lo, "first_hi": pol.first_hi}
+    if not kzero:
+        fields["A1"] = const["A1"]
+    emit, names = _dedupe({k: ("float", f32(v)) for k, v in fields.items()})
+    arrays = "\n".join(_c_array(name, a, ct) for name, (ct, a) in emit.items())
+    aliases = "\n".join(f"#define W_{k} {v}" for k, v in names.items())
+    c = _float32_constants(built, const, pol)
+    consts = "\n".join(f"#define {k} {_f(v)}" for k, v in c.items())
+    a1 = "" if kzero else "                acc += v[k] * W_A1[k * P + i];\n"
+    a1e = "" if kzero else "                t += fabsf(v[k]) * fabsf(W_A1[k * P + i]);\n"
+    return f"""/* lurie_net.c: unrolled MPC network in single precision, exported by lurie-cert.
+ *
+{comment}
+ *
+ * Layers (row form, float): zeta = x C1 + c0, v_0 = 0, s = v - clip(v, lo, hi),
+ * v+ = v A1 + s B1 + zeta.  A state stops at the first layer j+1 whose bound
+ *   FACTOR ||w_j+1 - w_j||_P + FACTOR1LN ||e_j||_2 + (the output's rounding)
+ * is <= the tolerance, where e_j bounds the float rounding of that layer (weights
+ * stored in float included) elementwise; every norm is an upper bound of the exact one
+ * (docs/design-notes.md, 'The float32 export').  No polish, no active-set cache: their
+ * certificates are derived for double rounding.
+ */
+#include <math.h>
+#include <stddef.h>
+#include <stdint.h>
+#include "lurie_net.h"
+
+#ifndef LURIE_NET_EARLY_EXIT
+#define LURIE_NET_EARLY_EXIT 1
+#endif
+
+#define N {n}
+#define M {m}
+#define P {p}
+#define DEPTH {int(built.depth)}
+{consts}
+
+{arrays}
+{aliases}
+
+/* work arrays: static (no variable-length array; not reentrant) */
+static float lo[P], hi[P], tau[P], z[P], dz[P], cz[P], v[P], vn[P], s[P];
+static float co[M > 0 ? M : 1];
+
+static int ln_last_layers = 0;
+
+/* First move from the iterate w (s its dead zone) and the bound on its rounding. */
+static float ln_output(const float *x, const float *w, float *u)
+{{
+    float worst = 0.0f;
+    int i, k;
+    for (i = 0; i < P; i++) {{
+        float c = w[i] < lo[i] ? lo[i] : w[i];
+        c = c > hi[i] ? hi[i] : c;
+        s[i] = w[i] - c;
+    }}
+    for (k = 0; k < M; k++) {{
+        float acc = 0.0f, mag = 0.0f, ds = 0.0f, uk;
+        for (i = 0; i < N; i++) {{
+            acc += x[i] * W_Yf[k * N + i];
+            mag += fabsf(x[i]) * fabsf(W_Yf[k * N + i]);
+        }}
+        for (i = 0; i < P; i++) {{
+            acc += s[i] * W_WfT[i * M + k];
+            mag += fabsf(s[i]) * fabsf(W_WfT[i * M + k]);
+        }}
+        ds = G_OUT * mag + O_CONST * co[k] + CLIP;
+        uk = acc < W_first_lo[k] ? W_first_lo[k] : acc;
+        u[k] = uk > W_first_hi[k] ? W_first_hi[k] : uk;
+        worst = ds > worst ? ds : worst;
+    }}
+    return worst;
+}}
+
+int lurie_net_evaluate(const LURIE_NET_REAL *x, LURIE_NET_REAL *u, LURIE_NET_REAL *bound)
+{{
+    float b = INFINITY;
+    int i, k, j;
+    for (i = 0; i < P; i++) {{   /* thresholds, zeta, and the bounds on their rounding */
+        float a = W_lo0[i], bb = W_hi0[i], ta = fabsf(W_lo0[i]), tb = fabsf(W_hi0[i]);
+        float zz = W_c0[i], zm = fabsf(W_c0[i]);
+        for (k = 0; k < N; k++) {{
+            const float ax = fabsf(x[k]);
+            if (!isinf(W_lo0[i])) {{ a += x[k] * W_lox[i * N + k]; ta += ax * fabsf(W_lox[i * N + k]); }}
+            if (!isinf(W_hi0[i])) {{ bb += x[k] * W_hix[i * N + k]; tb += ax * fabsf(W_hix[i * N + k]); }}
+            zz += x[k] * W_C1[k * P + i];
+            zm += ax * fabsf(W_C1[k * P + i]);
+        }}
+        if (isinf(W_lo0[i])) ta = 0.0f;
+        if (isinf(W_hi0[i])) tb = 0.0f;
+        lo[i] = a;
+        hi[i] = bb;
+        tau[i] = G_T * (ta > tb ? ta : tb);
+        z[i] = zz;
+        dz[i] = G_Z * zm;
+        v[i] = 0.0f;
+    }}
+    for (i = 0; i < P; i++) {{   /* the rounding of zeta and of the thresholds, through B1 */
+        float t = dz[i];
+        for (k = 0; k < P; k++) t += fabsf(W_B1[k * P + i]) * tau[k];
+        cz[i] = t;
+    }}
+    for (k = 0; k < M; k++) {{   /* ... and through the first move's rows */
+        float t = 0.0f;
+        for (i = 0; i < P; i++) t += fabsf(W_WfT[i * M + k]) * tau[i];
+        co[k] = t;
+    }}
+    for (j = 1; j <= DEPTH; j++) {{
+        const int cap = (j == DEPTH);
+        float ss = 0.0f, dd = 0.0f, dp;
+        for (i = 0; i < P; i++) {{
+            float c = v[i] < lo[i] ? lo[i] : v[i];
+            c = c > hi[i] ? hi[i] : c;
+            s[i] = v[i] - c;
+        }}
+        for (i = 0; i < P; i++) {{
+            float acc = z[i];
+            for (k = 0; k < P; k++) {{
+                acc += s[k] * W_B1[k * P + i];
+{a1}            }}
+            vn[i] = acc;
+        }}
+        for (k = 0; k < P; k++) {{   /* ||L' d||_2 and ||d||_2, d = v+ - v */
+            float y = 0.0f;
+            for (i = k; i < P; i++) y += (vn[i] - v[i]) * W_L[i * P + k];
+            ss += y * y;
+            dd += (vn[k] - v[k]) * (vn[k] - v[k]);
+        }}
+        dp = DP_N * sqrtf(ss) + DP_D * sqrtf(dd);   /* >= ||w_j+1 - w_j||_P */
+        if (cap || (LURIE_NET_EARLY_EXIT && FACTOR * dp <= TOL)) {{
+            float ee = 0.0f, e, ue;
+            for (i = 0; i < P; i++) {{   /* the rounding of this layer, elementwise */
+                float t = fabsf(z[i]);
+                for (k = 0; k < P; k++) {{
+                    t += fabsf(s[k]) * fabsf(W_B1[k * P + i]);
+{a1e}                }}
+                t = E_SUM * t + E_CONST * cz[i];
+                ee += t * t;
+            }}
+            e = sqrtf(ee) * DP_N;
+            ue = ln_output(x, vn, u);
+            b = (FACTOR * dp + FACTOR1LN * e + ue) * FINAL;
+            if (cap || b <= TOL) {{
+                ln_last_layers = j;
+                break;
+            }}
+        }}
+        for (i = 0; i < P; i++) v[i] = vn[i];
+    }}
+    if (bound != NULL) *bound = b;
+    return b <= TOL ? LURIE_NET_CERTIFIED : LURIE_NET_UNCERTIFIED;
+}}
+
+int lurie_net_layers(void)
+{{
+    return ln_last_layers;
+}}
+
+int lurie_net_solves(void)
+{{
+    return 0;
+}}
+
+void lurie_net_control(const LURIE_NET_REAL *x, LURIE_NET_REAL *u)
+{{
+    (void)lurie_net_evaluate(x, u, NULL);
+}}
+"""
+
+
+def _polish_form(built, max_bytes):
+    """``(built with the cache that fits, CExport pieces)`` of the polish form, or None if it cannot fit."""
+    const, pol, fields, dims = _c_arrays(replace(built, cache=None))
+    base = _array_bytes(fields) + 16 * built.net.n  # + the region's box
+    code = _CODE_BYTES["polish"]
+    cache = built.cache
+    if max_bytes is not None and code + base > max_bytes:
+        return None
+    k = 0 if cache is None else cache.n_sets
+    if cache is not None and max_bytes is not None:
+        tables = cache_tables(built)
+        room = max_bytes - code - base
+        lo, hi = 0, cache.n_sets  # the most sets whose tables fit the room left
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            if _cache_bytes(cache, tables, mid) <= room:
+                lo = mid
+            else:
+                hi = mid - 1
+        k = lo
+    kept = _cache_prefix(cache, built.net, k)
+    return replace(built, cache=kept), (0 if kept is None else kept.n_sets)
+
+
+def cache_tables(built):
+    """The C tables of the network's active-set cache (its law certificates attached), or None."""
+    if built.cache is None:
+        return None
+    from .polish import Polisher
+
+    Polisher(built.net, built.cache)  # attaches the law certificates the tables carry
+    return built.cache.c_tables()
+
+
+def c_export(built, *, max_bytes=DEFAULT_MAX_BYTES, dtype="float64") -> CExport:
+    """The C export of ``built`` within ``max_bytes`` of code plus constant data.
+
+    float64: the polish form with as many cached active sets as fit (most
+    frequent first), else the layers-only form (no polish: its data did
+    not fit); float32: the single-precision layers-only form.  The
+    certificate is kept in every form.  ``max_bytes=None``: no budget.
+
+    Raises
+    ------
+    InputError
+        Unknown ``dtype`` or a budget that is not a positive integer.
+    NotCertifiable
+        When even the smallest form does not fit, or ``dtype="float32"``
+        for a network without a convergence certificate.
+    """
+    from .errors import NotCertifiable
+
+    if dtype not in DTYPES:
+        raise InputError(f"dtype must be one of {', '.join(DTYPES)}, found {dtype!r}")
+    if max_bytes is not None and (int(max_bytes) != max_bytes or max_bytes < 1):
+        raise InputError(f"max_bytes must be a positive integer, found {max_bytes!r}")
+    if built.depth < 1:
+        raise InputError("the network has no layer to export (depth 0)")
+    net = built.net
+    n, m, p = net.n, net.m, net.n_units
+    available = 0 if built.cache is None else built.cache.n_sets
+    if dtype == "float32":
+        if not built.certified:
+            raise NotCertifiable("the float32 export's bound is the a posteriori Lipschitz bound, which needs "
+                                 "a convergence certificate; this network has none (export it as float64)")
+        from .fasteval import _constants
+
+        const = _constants(built)
+        from .polish import Polisher
+
+        pol = Polisher(net)
+        source = _float32_source(built, const, pol, n, m, p)
+        data = int(sum(max(1, np.asarray(a).size) * 4 for a in _float32_fields(built, const, pol).values()))
+        form, core, kept, wcet = "float32", None, 0, _wcet_float32(built)
+        workspace = _workspace(form, p, n, m, m, 1)
+        note = ("single precision throughout, no polish and no cache (their certificates are derived "
+                "for double rounding); the bound includes the float32 rounding")
+    else:
+        fit = _polish_form(built, max_bytes)
+        if fit is not None:
+            chosen, kept = fit
+            const, pol, fields, dims = _c_arrays(chosen)
+            emit, names = _dedupe(fields)
+            form = "polish"
+            tables = None if chosen.cache is None else chosen.cache.c_tables()
+            wcet = _wcet_polish(chosen, dims, tables)
+            note = (f"layers, certified exit and verified polish; {kept} of {available} cached active sets "
+                    "(most frequent first)")
+            nu = pol.H.shape[0]
+        else:
+            chosen, kept = replace(built, cache=None, polish=replace(built.polish, steps=0)), 0
+            const, pol, fields = _layers_arrays(built)
+            dims = {"cwords": 1, "csize": 0, "cper": 0}
+            emit, names = _dedupe(fields)
+            form = "layers"
+            wcet = _wcet_layers(built)
+            note = ("layers, certified exit and the a priori bound only: the polish's data does not fit "
+                    "the budget")
+            nu = m
+        source = _core_source(chosen, form, pol, const, names, emit, dims, n, m, p)
+        data = _array_bytes(emit) + 16 * n
+        core = (Path(__file__).with_name("_polish_core.h")).read_text()
+        workspace = _workspace(form, p, n, nu, m, dims["cwords"])
+    code = _CODE_BYTES[form]
+    if max_bytes is not None and code + data > max_bytes:
+        raise NotCertifiable(f"the export needs about {code + data} bytes of code and constant data "
+                             f"({data} of data, in its smallest form '{form}'), more than the budget of "
+                             f"{max_bytes} bytes; pass a larger --max-bytes")
+    stack = _FRAME_BYTES * _CHAIN[form]
+    sizes = {"code": code, "data": data, "workspace": workspace, "stack": stack}
+    header = _header(built, form, dtype, m, n, p, sizes, wcet, note)
+    return CExport(header=header, source=source, core=core, form=form, dtype=dtype, max_bytes=max_bytes,
+                   code_bytes=code, data_bytes=data, workspace_bytes=workspace, stack_bytes=stack, wcet=wcet,
+                   cached_sets=kept, cache_sets_available=available)
+
+
+def _float32_fields(built, const, pol):
+    net, m = built.net, built.net.m
+    out = {"B1": const["B1"], "C1": const["C1"], "c0": const["c0"], "L": const["L"], "lo0": net.lo0,
+           "lox": net.lox, "hi0": net.hi0, "hix": net.hix, "Yf": np.asarray(net.Yf)[:m],
+           "WfT": np.asarray(net.Wf)[:m].T, "first_lo": pol.first_lo, "first_hi": pol.first_hi}
+    if not const["kzero"]:
+        out["A1"] = const["A1"]
+    return out
+
+
+def c_source(built, **options) -> tuple[str, str, str | None]:
+    """``(header, source, core)`` text of the C export (``core``: ``lurie_polish_core.h``, None for float32).
+
+    ``options``: those of :func:`c_export` (``max_bytes``, ``dtype``).
+    """
+    ex = c_export(built, **options)
+    return ex.header, ex.source, ex.core
+
+
+def mean_work(built, export, *, samples=1000, seed=0) -> dict:
+    """Measured mean work of the network file and of its export, on random states of the region.
+
+    The export's polish (its cache cut to the budget, or dropped) is run by
+    :func:`lurie_cert.fasteval.evaluate_batch`; flops per layer and per
+    solve are those of the worst-case count.  Measured, on the samples only.
+    """
+    from .fasteval import evaluate_batch
+
+    X = np.random.default_rng(seed).uniform(built.region_lo, built.region_hi, (int(samples), built.net.n))
+    net = built.net
+    p = net.n_units
+    kzero = not np.any(built.gain)
+    layer = _layer_flops(p, kzero, built.certified)
+    solve = _solve_flops(p)
+
+    def run(b, dtype, polish):
+        r = evaluate_batch(b, X, dtype=dtype, polish=polish)
+        lm, sm = float(np.mean(r.layers)), float(np.mean(r.solves)) if polish else 0.0
+        return {"layers_mean": lm, "solves_mean": sm, "flops_mean": lm * layer + sm * solve,
+                "certified": float(np.mean(r.bound <= built.tol))}
+
+    full = run(built, np.float64, True)
+    if export.form == "polish":
+        ex = run(replace(built, cache=_cache_prefix(built.cache, net, export.cached_sets)), np.float64, True)
+    elif export.form == "layers":
+        ex = run(built, np.float64, False)
+    else:
+        ex = run(built, np.float32, False)
+    return {"states": int(samples), "seed": int(seed), "network_file": full, "export": ex,
+            "flops_ratio": ex["flops_mean"] / full["flops_mean"] if full["flops_mean"] > 0 else 1.0,
+            "note": "measured on random states of the region (evaluate_batch; float32: its float32 layers, "
+                    "whose exit test is the kernel's, not the export's rounding-aware one)"}
 
 
 def _out_dir(path):
@@ -276,19 +967,21 @@ def _write_all(files):
                 os.unlink(tmp)
 
 
-def export_c(built, out_dir) -> tuple[Path, Path]:
-    """Write ``lurie_net.h``, ``lurie_net.c`` and ``lurie_polish_core.h`` into ``out_dir``.
+def write_c(export, out_dir) -> tuple[Path, Path]:
+    """Write a :class:`CExport`'s files into ``out_dir`` (created if its parent exists): either all or none.
 
-    Returns the paths of the header and the source.  ``out_dir`` is created
-    if its parent exists.
+    Returns the paths of ``lurie_net.h`` and ``lurie_net.c`` (``lurie_polish_core.h`` beside them
+    unless the form is float32).
     """
     out = _out_dir(out_dir)
-    header, source, core = c_source(built)
     created = not out.exists()
     out.mkdir(exist_ok=True)
     h, c, k = out / "lurie_net.h", out / "lurie_net.c", out / "lurie_polish_core.h"
+    files = {h: export.header, c: export.source}
+    if export.core is not None:
+        files[k] = export.core
     try:
-        _write_all({h: header, c: source, k: core})
+        _write_all(files)
     except OSError as exc:
         if created:
             try:
@@ -297,6 +990,14 @@ def export_c(built, out_dir) -> tuple[Path, Path]:
                 pass
         raise InputError(f"{out}: cannot write ({exc.strerror or exc})") from None
     return h, c
+
+
+def export_c(built, out_dir, **options) -> tuple[Path, Path]:
+    """Write the C export of ``built`` into ``out_dir``; returns the paths of the header and the source.
+
+    ``options``: those of :func:`c_export` (``max_bytes``, ``dtype``).
+    """
+    return write_c(c_export(built, **options), out_dir)
 
 
 # --------------------------------------------------------------------------

@@ -31,6 +31,11 @@ def register(sub):
     p.add_argument("--samples", type=int, default=2000,
                    help="random states of the box for the measured work and the check (default: 2000)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the samples (default: 0)")
+    p.add_argument("--objective", choices=("mean", "worst-case"), default="mean",
+                   help="candidate choice: mean = the least measured mean work among the candidates whose "
+                        "certified layer count is within twice the smallest (batch evaluation); worst-case = "
+                        "the least certified worst-case work, depth x layer cost + every polish attempt "
+                        "(real-time deployment; no polish is a candidate) (default: mean)")
     add_soft(p)
     p.add_argument("--sign", metavar="KEY.pem", help="sign the file with this Ed25519 private key "
                                                      "(needs the 'sign' extra; default: unsigned)")
@@ -49,7 +54,8 @@ def run(args):
     lo, hi = parse_box(args.state_box, problem.n)
     res = build_network(problem, tol=args.tol, box_lo=lo, box_hi=hi, structure=args.structure,
                         scaling=args.scaling, check_samples=args.samples, seed=args.seed,
-                        soft=args.soft, progress=progress_printer())
+                        soft=args.soft, objective=args.objective,
+                        progress=progress_printer())
     save_network(args.out, res.built, sign_key=args.sign)
     data = {**res.to_json(), **_certificate_fields(res.built), "out": args.out, "signed": bool(args.sign)}
     return Outcome(0, data, res.summary() + f"\n  written to {args.out}" + (" (signed)" if args.sign else ""))

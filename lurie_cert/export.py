@@ -92,7 +92,7 @@ DTYPES = ("float64", "float32")
 
 # Upper estimates of the machine code (with the two descriptor structs) of each form of the
 # export, in bytes; tests compile every form with gcc -Os on this machine and check them.
-_CODE_BYTES = {"polish": 24_576, "layers": 6_144, "float32": 8_192}
+_CODE_BYTES = {"polish": 16_384, "layers": 4_096, "float32": 6_144}
 # Stack: no variable-length array and no recursion, every work array static, so a frame holds
 # scalars and spilled registers only; this allowance per frame of the deepest call chain is
 # checked against gcc -fstack-usage at -O0, -O2 and -Os by the tests.
@@ -400,13 +400,15 @@ class CExport:
 
 
 def _workspace(form, p, n, nu, m, cwords):
+    """Bytes of the static work arrays (RAM), with 32 bytes of alignment per array and 64 for scalars."""
     if form == "float32":
-        return 4 * (9 * p + 2 * m)
-    if form == "layers":
-        return 8 * 7 * p + p
-    # lc_eval_one 7 p doubles + p; lc_polish 5 p + p^2 + m; lc_certify 2 nu + n; kkt 3 p + n; cache key
-    return (8 * (7 * p + 5 * p + p * p + max(m, 1) + 2 * nu + n + 3 * p + n + max(m, 1))
-            + 4 * 2 * p + p * 4 + 8 * max(cwords, 1))
+        return 4 * (9 * p + max(m, 1)) + 32 * 10 + 64
+    if form == "layers":  # lc_eval_one: 6 p doubles and m
+        return 8 * (6 * p + max(m, 1)) + 32 * 7 + 64
+    # lc_eval_one 7 p doubles + p bytes; lc_polish 4 p doubles, 2 p bytes, p ints, p^2 (shared) and m;
+    # lc_certify 2 nu + n; lc_certify_kkt 3 p doubles, p ints, p bytes and n; the cache key
+    doubles = 7 * p + 4 * p + p * p + max(m, 1) + 2 * nu + n + 3 * p + n + max(m, 1)
+    return 8 * doubles + 4 * 2 * p + 4 * p + 8 * max(cwords, 1) + 32 * 32 + 64
 
 
 def _header(built, form, dtype, m, n, p, sizes, wcet, note):
@@ -597,12 +599,7 @@ def _float32_source(built, const, pol, n, m, p):
     net = built.net
     kzero = bool(const["kzero"])
     f32 = lambda a: np.asarray(a, dtype=np.float64).astype(np.float32)  # noqa: E731
-    fields = {"B1": const["B1"], "C1": const["C1"], "c0": const["c0"], "L": const["L"],
-              "lo0": net.lo0, "lox": net.lox, "hi0": net.hi0, "hix": net.hix,
-              "Yf": np.asarray(net.Yf)[:m], "WfT": np.asarray(net.Wf)[:m].T,
-              "first_lo": pol.first_lo, "first_hi": pol.first_hi}
-    if not kzero:
-        fields["A1"] = const["A1"]
+    fields = _float32_fields(built, const, pol)
     emit, names = _dedupe({k: ("float", f32(v)) for k, v in fields.items()})
     arrays = "\n".join(_c_array(name, a, ct) for name, (ct, a) in emit.items())
     aliases = "\n".join(f"#define W_{k} {v}" for k, v in names.items())
@@ -842,7 +839,8 @@ def c_export(built, *, max_bytes=DEFAULT_MAX_BYTES, dtype="float64") -> CExport:
 
         pol = Polisher(net)
         source = _float32_source(built, const, pol, n, m, p)
-        data = int(sum(max(1, np.asarray(a).size) * 4 for a in _float32_fields(built, const, pol).values()))
+        emit32, _ = _dedupe({k: ("float", v) for k, v in _float32_fields(built, const, pol).items()})
+        data = _array_bytes(emit32)
         form, core, kept, wcet = "float32", None, 0, _wcet_float32(built)
         workspace = _workspace(form, p, n, m, m, 1)
         note = ("single precision throughout, no polish and no cache (their certificates are derived "

@@ -32,14 +32,17 @@ DRIVER = r"""
 #include <stdio.h>
 #include "lurie_net.h"
 int main(void) {
-    double x[LURIE_NET_N], u[LURIE_NET_M], b;
+    double xd[LURIE_NET_N];
+    LURIE_NET_REAL x[LURIE_NET_N], u[LURIE_NET_M], b;
     for (;;) {
         int i;
-        for (i = 0; i < LURIE_NET_N; i++)
-            if (scanf("%lf", &x[i]) != 1) return 0;
+        for (i = 0; i < LURIE_NET_N; i++) {
+            if (scanf("%lf", &xd[i]) != 1) return 0;
+            x[i] = (LURIE_NET_REAL)xd[i];
+        }
         int status = lurie_net_evaluate(x, u, &b);
-        printf("%d %d %.17g", lurie_net_layers(), status, b);
-        for (i = 0; i < LURIE_NET_M; i++) printf(" %.17g", u[i]);
+        printf("%d %d %d %.17g", lurie_net_layers(), lurie_net_solves(), status, (double)b);
+        for (i = 0; i < LURIE_NET_M; i++) printf(" %.17g", (double)u[i]);
         printf("\n");
     }
 }
@@ -51,10 +54,11 @@ def _states(seed, count, scale=200.0):
     return np.vstack([X, [[260.0, -300.0]]])  # and one state outside the region
 
 
-def _compile_and_run(out_dir, X, extra=()):
+def _compile_and_run(out_dir, X, extra=(), *, solves=False):
+    """Compile the export with a driver and run it on the states X: (layers, status, bound, U[, solves])."""
     (out_dir / "driver.c").write_text(DRIVER)
     exe = out_dir / "driver"
-    proc = subprocess.run([CC, *STRICT, "-O2", *extra, "-I", str(out_dir), str(out_dir / "lurie_net.c"),
+    proc = subprocess.run([CC, *STRICT, "-Wvla", "-O2", *extra, "-I", str(out_dir), str(out_dir / "lurie_net.c"),
                            str(out_dir / "driver.c"), "-o", str(exe), "-lm"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
@@ -62,7 +66,8 @@ def _compile_and_run(out_dir, X, extra=()):
     run = subprocess.run([str(exe)], input=stdin, capture_output=True, text=True, timeout=60)
     assert run.returncode == 0, run.stderr
     rows = np.array([[float(t) for t in line.split()] for line in run.stdout.splitlines()])
-    return rows[:, 0].astype(int), rows[:, 1].astype(int), rows[:, 2], rows[:, 3:]
+    out = rows[:, 0].astype(int), rows[:, 2].astype(int), rows[:, 3], rows[:, 4:]
+    return (*out, rows[:, 1].astype(int)) if solves else out
 
 
 def _close_bounds(a, b, tol):
@@ -111,7 +116,9 @@ def test_c_export_header_carries_certificate(net_files):
         assert "[-200, 200], [-200, 200]" in comment
         assert "formulation: merged" in comment and "row scaling: jacobi" in comment
     assert "malloc" not in source and "#include <stdlib.h>" not in source
-    assert "void lurie_net_control(const double *x, double *u);" in header
+    assert "void lurie_net_control(const LURIE_NET_REAL *x, LURIE_NET_REAL *u);" in header
+    assert "int lurie_net_evaluate(const LURIE_NET_REAL *x, LURIE_NET_REAL *u, LURIE_NET_REAL *bound);" in header
+    assert "#define LURIE_NET_REAL double" in header
 
 
 def test_c_export_weights_round_trip_exactly(net_files):

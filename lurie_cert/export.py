@@ -348,7 +348,7 @@ def _cache_bytes(cache, tables, k):
     cend = coff[k] if k < coff.size else tables["ccert"].size
     p = cache.sets.shape[1]
     return int(8 * loff[k] + 8 * cend + 8 * buckets * tables["cwords"] + 4 * T + 4 * buckets * int(widths.max())
-               + p * k + 8 * k + 8 * k)
+               + p * k + 8 * (k + 1) + 8 * k)
 
 
 # ---- the export -------------------------------------------------------------------------------
@@ -770,7 +770,7 @@ void lurie_net_control(const LURIE_NET_REAL *x, LURIE_NET_REAL *u)
 def _polish_form(built, max_bytes):
     """``(built with the cache that fits, CExport pieces)`` of the polish form, or None if it cannot fit."""
     const, pol, fields, dims = _c_arrays(replace(built, cache=None))
-    base = _array_bytes(fields) + 16 * built.net.n  # + the region's box
+    base = _array_bytes(_dedupe(fields)[0]) + 16 * built.net.n  # + the region's box
     code = _CODE_BYTES["polish"]
     cache = built.cache
     if max_bytes is not None and code + base > max_bytes:

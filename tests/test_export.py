@@ -227,3 +227,190 @@ def test_c_export_of_a_state_constrained_network_matches_evaluate(tmp_path):
     exact = np.asarray(solve_exact(problem, X).u)[:, :1]
     assert np.all(np.abs(U - exact).max(axis=1) <= bound)  # every reported bound holds
     assert np.mean(status != 2) >= 0.99 and np.all((U >= -1) & (U <= 1))
+
+
+# --------------------------------------------------------------------------
+# footprint budget, worst case, stack, float32
+# --------------------------------------------------------------------------
+
+BOX = (np.full(2, -200.0), np.full(2, 200.0))
+
+
+@pytest.fixture(scope="module")
+def seed_cached(problem):
+    """The seed network as build makes it (K = 0, the polish and an active-set cache)."""
+    from lurie_cert.build import build_network
+
+    built = build_network(problem, tol=1e-6, box_lo=BOX[0], box_hi=BOX[1], check_samples=200).built
+    assert built.cache is not None and built.cache.n_sets > 10
+    return built
+
+
+def _seed_states(seed, count):
+    from lurie_cert.bounds import box_vertices
+
+    return np.vstack([box_vertices(*BOX), np.random.default_rng(seed).uniform(*BOX, (count, 2))])
+
+
+def _object_size(out_dir, opt="-Os", extra=()):
+    """(text + data, bss, stack-usage lines) of the compiled export (gcc, size)."""
+    obj = out_dir / f"ln{opt}.o"
+    proc = subprocess.run([CC, *STRICT, "-Wvla", opt, "-fstack-usage", *extra, "-c", str(out_dir / "lurie_net.c"),
+                           "-o", str(obj)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    size = shutil.which("size")
+    fields = subprocess.run([size, str(obj)], capture_output=True, text=True).stdout.splitlines()[1].split()
+    su = obj.with_suffix(".su").read_text().splitlines()
+    return int(fields[0]) + int(fields[1]), int(fields[2]), su
+
+
+needs_size = pytest.mark.skipif(CC is None or shutil.which("size") is None, reason="no C compiler or size")
+
+
+@needs_size
+@pytest.mark.parametrize("budget", ["all", "some", "layers"])
+def test_c_export_fits_its_budget_and_stays_sound(problem, seed_cached, tmp_path, budget):
+    """A budget keeps the most frequent cached sets that fit, or drops the polish; the compiled
+    code plus data fits (gcc -Os, size); every answer lies within its bound of the exact MPC."""
+    from lurie_cert.exact import solve_exact
+    from lurie_cert.export import c_export, write_c
+
+    full = c_export(seed_cached, max_bytes=None)
+    assert full.cached_sets == seed_cached.cache.n_sets
+    max_bytes = {"all": full.footprint_bytes, "some": full.footprint_bytes - 30_000,
+                 "layers": c_export(seed_cached, max_bytes=None, dtype="float64").data_bytes // 4}[budget]
+    ex = c_export(seed_cached, max_bytes=max_bytes)
+    assert ex.footprint_bytes <= max_bytes
+    if budget == "all":
+        assert ex.form == "polish" and ex.cached_sets == full.cached_sets
+    elif budget == "some":
+        assert ex.form == "polish" and 0 < ex.cached_sets < full.cached_sets
+    else:
+        assert ex.form == "layers" and ex.cached_sets == 0 and ex.wcet["solves"] == 0
+    write_c(ex, tmp_path / "c")
+    total, bss, _ = _object_size(tmp_path / "c")
+    assert total <= ex.footprint_bytes <= max_bytes, (total, ex.footprint_bytes)
+    assert total >= ex.data_bytes  # the data figure is the constant arrays themselves
+    assert bss <= ex.workspace_bytes
+    X = _seed_states(5, 400)
+    layers, status, bound, U, solves = _compile_and_run(tmp_path / "c", X, solves=True)
+    exact = np.asarray(solve_exact(problem, X).u)[:, :1]
+    err = np.abs(U - exact).max(axis=1)
+    # (+1e-12: the exact solver's and the output's own rounding, as the tests above)
+    assert np.all(err <= bound + 1e-12) and np.all(status != 2) and err.max() <= seed_cached.tol
+    assert layers.max() <= ex.wcet["layers"] and solves.max() <= ex.wcet["solves"]
+    if budget == "layers":
+        assert np.all(status == 0) and layers.mean() > 5  # no polish: the layers do the work
+    else:
+        assert np.mean(status == 1) > 0.9
+
+
+def test_c_export_budget_too_small_is_refused_exit_1(seed_cached, tmp_path, capsys):
+    from lurie_cert.netfile import save_network
+
+    path = tmp_path / "seed.npz"
+    save_network(path, seed_cached)
+    code = main(["export", str(path), "--format", "c", "--out", str(tmp_path / "c"), "--max-bytes", "2000",
+                 "--json"])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 1 and data["status"] != "ok" and "--max-bytes" in data["reason"]
+    assert not (tmp_path / "c").exists()
+
+
+@needs_size
+@pytest.mark.parametrize("opt", ["-O0", "-O2", "-Os"])
+def test_c_export_stack_is_static_and_covered(seed_cached, tmp_path, opt):
+    """No VLA and no recursion: gcc -fstack-usage gives a figure per function, and the sum over
+    every function (at least any call chain) is within the export's stack_bytes."""
+    from lurie_cert.export import c_export, write_c
+
+    for form_budget in (None, 40_000):
+        ex = c_export(seed_cached, max_bytes=form_budget)
+        out = tmp_path / f"c{form_budget}"
+        write_c(ex, out)
+        _, _, su = _object_size(out, opt)
+        frames = [int(line.split("\t")[1]) for line in su]
+        kinds = {line.split("\t")[2] for line in su}
+        assert frames and sum(frames) <= ex.stack_bytes, (sum(frames), ex.stack_bytes)
+        # -O0 passes the 7th and 8th arguments by push ("dynamic,bounded": still a bounded frame)
+        assert kinds <= ({"static"} if opt != "-O0" else {"static", "dynamic,bounded"})
+        assert re.search(r"^#define LURIE_NET_STACK_BYTES (\d+)$", ex.header, re.M).group(1) == str(ex.stack_bytes)
+        source = ex.source + (ex.core or "")
+        assert "malloc" not in source and "alloca" not in source
+
+
+def test_c_export_reports_worst_case_in_json_and_header(seed_cached, tmp_path, capsys):
+    from lurie_cert.netfile import save_network
+
+    path = tmp_path / "seed.npz"
+    save_network(path, seed_cached)
+    code = main(["export", str(path), "--format", "c", "--out", str(tmp_path / "c"), "--json", "--samples", "200"])
+    data = json.loads(capsys.readouterr().out)
+    assert code == 0 and data["status"] == "ok"
+    w = data["wcet"]
+    assert w["layers"] == seed_cached.depth
+    sched = seed_cached.polish
+    calls = len(range(sched.first, seed_cached.depth, sched.every))
+    assert w["solves"] == calls * (sched.steps + 1)  # every polish attempt: cached set, then its steps
+    assert w["flops"] > w["layers"] * 2 * seed_cached.net.n_units ** 2  # at least the layers' products
+    assert data["stack_bytes"] > 0 and data["code_bytes"] > 0 and data["data_bytes"] > 0
+    assert data["mean_work"]["export"]["layers_mean"] >= 1
+    header = (tmp_path / "c" / "lurie_net.h").read_text()
+    for key, macro in (("layers", "LAYERS"), ("solves", "SOLVES")):
+        assert f"#define LURIE_NET_WCET_{macro} {w[key]}\n" in header
+    assert f"#define LURIE_NET_WCET_FLOPS {w['flops']}L\n" in header
+
+
+FLOAT_FLAGS = ["-Wdouble-promotion", "-fsingle-precision-constant"]
+
+
+@needs_cc
+@pytest.mark.parametrize("gain", ["zero", "full"])
+def test_c_export_float32(problem, tmp_path, gain):
+    """float throughout (no double promotion); every certified answer within its bound of the
+    float64 MPC; every answer within the tolerance 1e-4."""
+    from _net_helpers import circle_network
+
+    from lurie_cert.exact import solve_exact
+
+    built = circle_network(problem, gain=gain, tol=1e-4)
+    export_c(built, tmp_path / "c", dtype="float32")
+    assert not (tmp_path / "c" / "lurie_polish_core.h").exists()
+    header = (tmp_path / "c" / "lurie_net.h").read_text()
+    assert "#define LURIE_NET_REAL float" in header
+    source = (tmp_path / "c" / "lurie_net.c").read_text()
+    assert "double" not in source.split("*/", 1)[1]
+    X = np.vstack([_seed_states(9, 600), 0.01 * _seed_states(10, 100)])
+    X = X.astype(np.float32).astype(np.float64)  # the states the float32 code sees
+    layers, status, bound, U = _compile_and_run(tmp_path / "c", X, FLOAT_FLAGS)
+    exact = np.asarray(solve_exact(problem, X).u)[:, :1]
+    err = np.abs(U - exact).max(axis=1)
+    cert = status == 0
+    assert np.all(status != 1)  # no polish in float32
+    assert np.all(err[cert] <= bound[cert]) and np.all(bound[cert] <= built.tol)
+    assert err.max() <= 1e-4
+    assert cert.any()  # small states certify (the rounding grows with the state)
+    assert np.all(layers <= built.depth)
+
+
+def test_c_export_float32_needs_a_certificate(tmp_path):
+    from lurie_cert.errors import NotCertifiable
+    from lurie_cert.export import c_export
+
+    class Measured:  # only what c_export reads before refusing
+        certified = False
+        depth = 3
+        cache = None
+        net = type("N", (), {"n": 2, "m": 1, "n_units": 4})()
+
+    with pytest.raises(NotCertifiable, match="convergence certificate"):
+        c_export(Measured(), dtype="float32")
+
+
+def test_build_objective_worst_case_on_the_seed(problem):
+    from lurie_cert.build import build_network
+
+    res = build_network(problem, tol=1e-6, box_lo=BOX[0], box_hi=BOX[1], check_samples=200,
+                        objective="worst-case")
+    assert res.built.depth <= 30 and res.to_json()["objective"] == "worst-case"
+    assert res.chosen["worst_work"] <= min(r["worst_work"] for r in res.candidates if "worst_work" in r)

@@ -300,9 +300,12 @@ def _wcet_float32(built):
     n, p, m = net.n, net.n_units, net.m
     kzero = not np.any(built.gain)
     depth = int(built.depth)
-    check = (4 if kzero else 6) * p * p + 6 * p + 2 * _output_flops(n, p, m) + 4 * m * p + 24
-    per_state = 8 * p * n + 2 * p * p + 4 * p + 2 * m * p
-    flops = per_state + depth * (_layer_flops(p, kzero, True) + 2 * p + check)
+    add = 8  # flops of one compensated multiply-add (ln_add: TwoProduct by fmaf, TwoSum, |h|)
+    terms = 3 + 2 * n + (4 if kzero else 6) * p
+    check = (16 * p + p * (add * terms + 2 * p + 8) + 3 * p * (p + 1) + 6 * p + 8
+             + m * (add * (2 * n + 4 * p) + 2 * p + 12) + 12)
+    per_state = p * (add * (4 + 4 * n) + 2 * n + 12)
+    flops = per_state + depth * (_layer_flops(p, kzero, True) + p + check)
     return {"layers": depth, "solves": 0, "flops": int(flops)}
 
 
@@ -401,8 +404,8 @@ class CExport:
 
 def _workspace(form, p, n, nu, m, cwords):
     """Bytes of the static work arrays (RAM), with 32 bytes of alignment per array and 64 for scalars."""
-    if form == "float32":
-        return 4 * (9 * p + max(m, 1)) + 32 * 10 + 64
+    if form == "float32":  # 14 arrays of p floats
+        return 4 * 14 * p + 32 * 14 + 64
     if form == "layers":  # lc_eval_one: 6 p doubles and m
         return 8 * (6 * p + max(m, 1)) + 32 * 7 + 64
     # lc_eval_one 7 p doubles + p bytes; lc_polish 4 p doubles, 2 p bytes, p ints, p^2 (shared) and m;
@@ -565,27 +568,27 @@ void lurie_net_control(const double *x, double *u)
 def _float32_constants(built, const, pol):
     """The float32 bound's constants (docs/design-notes.md, 'The float32 export'), rounded up."""
     net = built.net
-    n, p, m = net.n, net.n_units, net.m
+    n, p = net.n, net.n_units
     u = _U32
     P = 0.5 * (np.asarray(built.P) + np.asarray(built.P).T)
     L = np.linalg.cholesky(P)
     ln = float(np.sqrt(np.linalg.eigvalsh(P)[-1])) * (1 + 1e-9)      # ||L||_2
     kappa = float(np.linalg.norm(np.abs(L), 2)) * (1 + 1e-9)        # || |L| ||_2
-    g_sum = _gamma32(p + 3)                                         # a float sum of squares, then sqrt
+    g_norm = _gamma32(p + 3)                                        # a float sum of squares, then sqrt
+    terms = 2 * (2 + 2 * n + 6 * p + 1)                             # products of the longest compensated sum
     bounds = np.r_[pol.first_lo, pol.first_hi]
     fin = np.abs(bounds[np.isfinite(bounds)])
-    infl = 1 + 2 * _gamma32(2 * p + 2 * n + 8)  # a nonnegative float sum of k terms is >= (1 - gamma_k) x exact
     return {
         "FACTOR": _up32(const["factor"] * (1 + 1e-12)),
-        "FACTOR1LN": _up32(const["factor1"] * ln * (1 + 1e-12)),
-        "DP_N": _up32(1 + g_sum + 1e-12),
-        "DP_D": _up32((_gamma32(p + 2) * kappa + 2 * u * ln) * (1 + g_sum) * (1 + 1e-12)),
-        "E_SUM": _up32((_gamma32(2 * p + 4) + 2 * u) * infl * (1 + g_sum)),
-        "E_CONST": _up32(infl * (1 + g_sum)),
-        "G_Z": _up32(_gamma32(n + 3) * infl),
-        "G_T": _up32(_gamma32(n + 3) * infl),
-        "G_OUT": _up32((_gamma32(n + p + 3) + 2 * u) * infl),
-        "O_CONST": _up32(infl),
+        "FACTOR1": _up32(const["factor1"] * (1 + 1e-12)),
+        "NORM": _up32(1 + g_norm + 1e-12),
+        "NORM_R": _up32((_gamma32(p + 2) * kappa + 2 * u * ln) * (1 + g_norm) * (1 + 1e-12)),
+        "NORM_E": _up32(ln * (1 + g_norm) * (1 + 1e-12)),
+        "C2": _up32(4 * _gamma32(terms) ** 2 * (1 + _gamma32(terms)) + 4 * u * u),
+        "U2": _up32(2 * u * (1 + 1e-6)),
+        "U4SQ": _up32(4 * u * u * (1 + 1e-6)),
+        "PROP": _up32((1 + 4 * u) * (1 + _gamma32(2 * p + 2))),
+        "ETA": _up32(terms * 2.0 ** -120),
         "CLIP": _up32(u * (float(fin.max()) if fin.size else 0.0) * 2),
         "FINAL": _up32(1 + 16 * u),
         "TOL": np.float32(built.tol) if float(np.float32(built.tol)) <= built.tol
@@ -593,31 +596,51 @@ def _float32_constants(built, const, pol):
     }
 
 
+def _split32(a):
+    """``(hi, lo)`` float32 arrays with hi + lo = a to about 2^-48 relatively (the double weights as float pairs)."""
+    a = np.asarray(a, dtype=np.float64)
+    hi = a.astype(np.float32)
+    with np.errstate(invalid="ignore"):
+        lo = np.where(np.isfinite(a), a - hi.astype(np.float64), 0.0).astype(np.float32)
+    return hi, lo
+
+
+def _float32_emit(built, const, pol):
+    """The float32 form's arrays: each weight as a float pair hi + lo (L and the input bounds: hi only)."""
+    fields = {}
+    for k, v in _float32_fields(built, const, pol).items():
+        hi, lo = _split32(v)
+        fields[k] = ("float", hi)
+        if k not in ("L", "first_lo", "first_hi"):
+            fields[k + "_lo"] = ("float", lo)
+    return _dedupe(fields)
+
+
 def _float32_source(built, const, pol, n, m, p):
     """lurie_net.c of the float32 form: float throughout, no polish, the exit bound with its rounding."""
     comment = "\n".join(" * " + line for line in certificate_lines(built, dtype="float32"))
-    net = built.net
     kzero = bool(const["kzero"])
-    f32 = lambda a: np.asarray(a, dtype=np.float64).astype(np.float32)  # noqa: E731
-    fields = _float32_fields(built, const, pol)
-    emit, names = _dedupe({k: ("float", f32(v)) for k, v in fields.items()})
+    emit, names = _float32_emit(built, const, pol)
     arrays = "\n".join(_c_array(name, a, ct) for name, (ct, a) in emit.items())
     aliases = "\n".join(f"#define W_{k} {v}" for k, v in names.items())
     c = _float32_constants(built, const, pol)
     consts = "\n".join(f"#define {k} {_f(v)}" for k, v in c.items())
     a1 = "" if kzero else "                acc += v[k] * W_A1[k * P + i];\n"
-    a1e = "" if kzero else "                t += fabsf(v[k]) * fabsf(W_A1[k * P + i]);\n"
+    a1c = "" if kzero else ("            ln_add(&acc, w[k], W_A1[k * P + i]);\n"
+                            "            ln_add(&acc, w[k], W_A1_lo[k * P + i]);\n")
     return f"""/* lurie_net.c: unrolled MPC network in single precision, exported by lurie-cert.
  *
 {comment}
  *
  * Layers (row form, float): zeta = x C1 + c0, v_0 = 0, s = v - clip(v, lo, hi),
- * v+ = v A1 + s B1 + zeta.  A state stops at the first layer j+1 whose bound
- *   FACTOR ||w_j+1 - w_j||_P + FACTOR1LN ||e_j||_2 + (the output's rounding)
- * is <= the tolerance, where e_j bounds the float rounding of that layer (weights
- * stored in float included) elementwise; every norm is an upper bound of the exact one
- * (docs/design-notes.md, 'The float32 export').  No polish, no active-set cache: their
- * certificates are derived for double rounding.
+ * v+ = v A1 + s B1 + zeta.  When the step ||v+ - v||_P is small enough, the exit
+ * test evaluates the residual r = T(w) - w of the exact network (the double weights as
+ * float pairs hi + lo) at the iterate w by compensated sums (TwoSum, TwoProduct by
+ * fmaf; Ogita, Rump & Oishi 2005, Dot2), with a bound on what is left of its rounding,
+ * and bounds |u(w) - u*|_inf <= c/(1-rate) ||r||_P (Banach) plus the output's rounding
+ * (docs/design-notes.md, 'The float32 export').  Needs IEEE single precision with
+ * round-to-nearest and no reassociation (no -ffast-math).  No polish, no active-set
+ * cache: their certificates are derived for double rounding.
  */
 #include <math.h>
 #include <stddef.h>
@@ -638,75 +661,142 @@ def _float32_source(built, const, pol, n, m, p):
 {aliases}
 
 /* work arrays: static (no variable-length array; not reentrant) */
-static float lo[P], hi[P], tau[P], z[P], dz[P], cz[P], v[P], vn[P], s[P];
-static float co[M > 0 ? M : 1];
+static float lo[P], hi[P], lo2[P], hi2[P], dthr[P], z[P], v[P], vn[P], s[P];
+static float sh[P], sl[P], ds[P], r[P], er[P];
 
 static int ln_last_layers = 0;
 
-/* First move from the iterate w (s its dead zone) and the bound on its rounding. */
-static float ln_output(const float *x, const float *w, float *u)
+typedef struct {{ float p, s, mag; }} ln_acc;   /* p + s: the sum; mag: the sum of |terms| */
+
+static void ln_two_sum(float a, float b, float *x, float *e)   /* x + e = a + b exactly (Knuth) */
 {{
-    float worst = 0.0f;
-    int i, k;
+    const float t = a + b, z2 = t - a;
+    *x = t;
+    *e = (a - (t - z2)) + (b - z2);
+}}
+
+static void ln_add(ln_acc *c, float a, float b)   /* c += a b, the product split exactly by fmaf */
+{{
+    const float h = a * b, e = fmaf(a, b, -h);
+    float q;
+    ln_two_sum(c->p, h, &c->p, &q);
+    c->s += q + e;
+    c->mag += fabsf(h);
+}}
+
+/* The dead zone of w against the exact thresholds (pairs), as a pair sh + sl, and its error. */
+static void ln_deadzone(const float *w)
+{{
+    int i;
     for (i = 0; i < P; i++) {{
-        float c = w[i] < lo[i] ? lo[i] : w[i];
-        c = c > hi[i] ? hi[i] : c;
-        s[i] = w[i] - c;
+        float a, b, c;
+        sh[i] = 0.0f;
+        sl[i] = 0.0f;
+        ds[i] = dthr[i];
+        if (!isinf(lo[i])) {{
+            ln_two_sum(w[i], -lo[i], &a, &b);
+            c = b - lo2[i];
+            if (a + c < 0.0f) {{ sh[i] = a; sl[i] = c; }}
+            ds[i] += U4SQ * (fabsf(w[i]) + fabsf(lo[i]));
+        }}
+        if (!isinf(hi[i])) {{
+            ln_two_sum(w[i], -hi[i], &a, &b);
+            c = b - hi2[i];
+            if (a + c > 0.0f) {{ sh[i] = a; sl[i] = c; }}
+            ds[i] += U4SQ * (fabsf(w[i]) + fabsf(hi[i]));
+        }}
     }}
-    for (k = 0; k < M; k++) {{
-        float acc = 0.0f, mag = 0.0f, ds = 0.0f, uk;
+}}
+
+/* The certified bound at the iterate w, and the first move u from it. */
+static float ln_bound(const float *x, const float *w, LURIE_NET_REAL *u)
+{{
+    float nr = 0.0f, rr = 0.0f, ee = 0.0f, ue = 0.0f;
+    int i, k;
+    ln_deadzone(w);
+    for (i = 0; i < P; i++) {{   /* r = T(w) - w, compensated */
+        ln_acc acc = {{0.0f, 0.0f, 0.0f}};
+        float prop = 0.0f;
+        ln_add(&acc, 1.0f, W_c0[i]);
+        ln_add(&acc, 1.0f, W_c0_lo[i]);
+        for (k = 0; k < N; k++) {{
+            ln_add(&acc, x[k], W_C1[k * P + i]);
+            ln_add(&acc, x[k], W_C1_lo[k * P + i]);
+        }}
+        for (k = 0; k < P; k++) {{
+            ln_add(&acc, sh[k], W_B1[k * P + i]);
+            ln_add(&acc, sh[k], W_B1_lo[k * P + i]);
+            ln_add(&acc, sl[k], W_B1[k * P + i]);
+            ln_add(&acc, sl[k], W_B1_lo[k * P + i]);
+{a1c}            prop += fabsf(W_B1[k * P + i]) * ds[k];
+        }}
+        ln_add(&acc, -1.0f, w[i]);
+        r[i] = acc.p + acc.s;
+        er[i] = U2 * fabsf(r[i]) + C2 * acc.mag + PROP * prop + ETA;
+    }}
+    for (k = 0; k < P; k++) {{   /* ||L' r||_2, ||r||_2, ||err||_2 */
+        float y = 0.0f;
+        for (i = k; i < P; i++) y += r[i] * W_L[i * P + k];
+        nr += y * y;
+        rr += r[k] * r[k];
+        ee += er[k] * er[k];
+    }}
+    for (k = 0; k < M; k++) {{   /* the first move from w, compensated, clipped */
+        ln_acc acc = {{0.0f, 0.0f, 0.0f}};
+        float prop = 0.0f, uk, e;
         for (i = 0; i < N; i++) {{
-            acc += x[i] * W_Yf[k * N + i];
-            mag += fabsf(x[i]) * fabsf(W_Yf[k * N + i]);
+            ln_add(&acc, x[i], W_Yf[k * N + i]);
+            ln_add(&acc, x[i], W_Yf_lo[k * N + i]);
         }}
         for (i = 0; i < P; i++) {{
-            acc += s[i] * W_WfT[i * M + k];
-            mag += fabsf(s[i]) * fabsf(W_WfT[i * M + k]);
+            ln_add(&acc, sh[i], W_WfT[i * M + k]);
+            ln_add(&acc, sh[i], W_WfT_lo[i * M + k]);
+            ln_add(&acc, sl[i], W_WfT[i * M + k]);
+            ln_add(&acc, sl[i], W_WfT_lo[i * M + k]);
+            prop += fabsf(W_WfT[i * M + k]) * ds[i];
         }}
-        ds = G_OUT * mag + O_CONST * co[k] + CLIP;
-        uk = acc < W_first_lo[k] ? W_first_lo[k] : acc;
+        uk = acc.p + acc.s;
+        e = U2 * fabsf(uk) + C2 * acc.mag + PROP * prop + ETA + CLIP;
+        uk = uk < W_first_lo[k] ? W_first_lo[k] : uk;
         u[k] = uk > W_first_hi[k] ? W_first_hi[k] : uk;
-        worst = ds > worst ? ds : worst;
+        ue = e > ue ? e : ue;
     }}
-    return worst;
+    return (FACTOR1 * (NORM * sqrtf(nr) + NORM_R * sqrtf(rr) + NORM_E * sqrtf(ee)) + ue) * FINAL;
 }}
 
 int lurie_net_evaluate(const LURIE_NET_REAL *x, LURIE_NET_REAL *u, LURIE_NET_REAL *bound)
 {{
     float b = INFINITY;
-    int i, k, j;
-    for (i = 0; i < P; i++) {{   /* thresholds, zeta, and the bounds on their rounding */
-        float a = W_lo0[i], bb = W_hi0[i], ta = fabsf(W_lo0[i]), tb = fabsf(W_hi0[i]);
-        float zz = W_c0[i], zm = fabsf(W_c0[i]);
+    int i, k, j, next = 1, gap = 1;
+    for (i = 0; i < P; i++) {{   /* thresholds (pairs, compensated) and zeta (float, for the layers) */
+        ln_acc al = {{0.0f, 0.0f, 0.0f}}, ah = {{0.0f, 0.0f, 0.0f}};
+        float zz = W_c0[i];
+        ln_add(&al, 1.0f, W_lo0[i]);
+        ln_add(&al, 1.0f, W_lo0_lo[i]);
+        ln_add(&ah, 1.0f, W_hi0[i]);
+        ln_add(&ah, 1.0f, W_hi0_lo[i]);
         for (k = 0; k < N; k++) {{
-            const float ax = fabsf(x[k]);
-            if (!isinf(W_lo0[i])) {{ a += x[k] * W_lox[i * N + k]; ta += ax * fabsf(W_lox[i * N + k]); }}
-            if (!isinf(W_hi0[i])) {{ bb += x[k] * W_hix[i * N + k]; tb += ax * fabsf(W_hix[i * N + k]); }}
+            if (!isinf(W_lo0[i])) {{
+                ln_add(&al, x[k], W_lox[i * N + k]);
+                ln_add(&al, x[k], W_lox_lo[i * N + k]);
+            }}
+            if (!isinf(W_hi0[i])) {{
+                ln_add(&ah, x[k], W_hix[i * N + k]);
+                ln_add(&ah, x[k], W_hix_lo[i * N + k]);
+            }}
             zz += x[k] * W_C1[k * P + i];
-            zm += ax * fabsf(W_C1[k * P + i]);
         }}
-        if (isinf(W_lo0[i])) ta = 0.0f;
-        if (isinf(W_hi0[i])) tb = 0.0f;
-        lo[i] = a;
-        hi[i] = bb;
-        tau[i] = G_T * (ta > tb ? ta : tb);
+        if (isinf(W_lo0[i])) {{ lo[i] = W_lo0[i]; lo2[i] = 0.0f; al.mag = 0.0f; }}
+        else ln_two_sum(al.p, al.s, &lo[i], &lo2[i]);
+        if (isinf(W_hi0[i])) {{ hi[i] = W_hi0[i]; hi2[i] = 0.0f; ah.mag = 0.0f; }}
+        else ln_two_sum(ah.p, ah.s, &hi[i], &hi2[i]);
+        dthr[i] = C2 * (al.mag > ah.mag ? al.mag : ah.mag) + ETA;
         z[i] = zz;
-        dz[i] = G_Z * zm;
         v[i] = 0.0f;
-    }}
-    for (i = 0; i < P; i++) {{   /* the rounding of zeta and of the thresholds, through B1 */
-        float t = dz[i];
-        for (k = 0; k < P; k++) t += fabsf(W_B1[k * P + i]) * tau[k];
-        cz[i] = t;
-    }}
-    for (k = 0; k < M; k++) {{   /* ... and through the first move's rows */
-        float t = 0.0f;
-        for (i = 0; i < P; i++) t += fabsf(W_WfT[i * M + k]) * tau[i];
-        co[k] = t;
     }}
     for (j = 1; j <= DEPTH; j++) {{
         const int cap = (j == DEPTH);
-        float ss = 0.0f, dd = 0.0f, dp;
+        float ss = 0.0f;
         for (i = 0; i < P; i++) {{
             float c = v[i] < lo[i] ? lo[i] : v[i];
             c = c > hi[i] ? hi[i] : c;
@@ -719,32 +809,19 @@ int lurie_net_evaluate(const LURIE_NET_REAL *x, LURIE_NET_REAL *u, LURIE_NET_REA
 {a1}            }}
             vn[i] = acc;
         }}
-        for (k = 0; k < P; k++) {{   /* ||L' d||_2 and ||d||_2, d = v+ - v */
+        for (k = 0; k < P; k++) {{   /* ||L' d||_2, d = v+ - v: when to test (not a bound) */
             float y = 0.0f;
             for (i = k; i < P; i++) y += (vn[i] - v[i]) * W_L[i * P + k];
             ss += y * y;
-            dd += (vn[k] - v[k]) * (vn[k] - v[k]);
-        }}
-        dp = DP_N * sqrtf(ss) + DP_D * sqrtf(dd);   /* >= ||w_j+1 - w_j||_P */
-        if (cap || (LURIE_NET_EARLY_EXIT && FACTOR * dp <= TOL)) {{
-            float ee = 0.0f, e, ue;
-            for (i = 0; i < P; i++) {{   /* the rounding of this layer, elementwise */
-                float t = fabsf(z[i]);
-                for (k = 0; k < P; k++) {{
-                    t += fabsf(s[k]) * fabsf(W_B1[k * P + i]);
-{a1e}                }}
-                t = E_SUM * t + E_CONST * cz[i];
-                ee += t * t;
-            }}
-            e = sqrtf(ee) * DP_N;
-            ue = ln_output(x, vn, u);
-            b = (FACTOR * dp + FACTOR1LN * e + ue) * FINAL;
-            if (cap || b <= TOL) {{
-                ln_last_layers = j;
-                break;
-            }}
         }}
         for (i = 0; i < P; i++) v[i] = vn[i];
+        if (cap || (LURIE_NET_EARLY_EXIT && j >= next && FACTOR * sqrtf(ss) <= TOL)) {{
+            b = ln_bound(x, v, u);
+            ln_last_layers = j;
+            if (b <= TOL) break;
+            next = j + gap;   /* the float iterate may not get closer: test less often */
+            gap *= 2;
+        }}
     }}
     if (bound != NULL) *bound = b;
     return b <= TOL ? LURIE_NET_CERTIFIED : LURIE_NET_UNCERTIFIED;
@@ -839,8 +916,7 @@ def c_export(built, *, max_bytes=DEFAULT_MAX_BYTES, dtype="float64") -> CExport:
 
         pol = Polisher(net)
         source = _float32_source(built, const, pol, n, m, p)
-        emit32, _ = _dedupe({k: ("float", v) for k, v in _float32_fields(built, const, pol).items()})
-        data = _array_bytes(emit32)
+        data = _array_bytes(_float32_emit(built, const, pol)[0])
         form, core, kept, wcet = "float32", None, 0, _wcet_float32(built)
         workspace = _workspace(form, p, n, m, m, 1)
         note = ("single precision throughout, no polish and no cache (their certificates are derived "

@@ -97,7 +97,9 @@ _CODE_BYTES = {"polish": 16_384, "layers": 4_096, "float32": 6_144}
 # scalars and spilled registers only; this allowance per frame of the deepest call chain is
 # checked against gcc -fstack-usage at -O0, -O2 and -Os by the tests.
 _FRAME_BYTES = 512
-_CHAIN = {"polish": 6, "layers": 3, "float32": 2}  # entry, lc_eval_one, lc_polish, lc_certify, ...
+# the deepest call chains: lurie_net_evaluate, lc_eval_one, lc_polish, lc_certify, lc_certify_kkt (+ one);
+# lurie_net_evaluate, lc_eval_one, lc_output; lurie_net_evaluate, ln_bound, ln_add, ln_two_sum
+_CHAIN = {"polish": 6, "layers": 3, "float32": 4}
 
 _U32 = 2.0 ** -24  # unit roundoff of IEEE single precision
 
@@ -922,7 +924,11 @@ def c_export(built, *, max_bytes=DEFAULT_MAX_BYTES, dtype="float64") -> CExport:
         note = ("single precision throughout, no polish and no cache (their certificates are derived "
                 "for double rounding); the bound includes the float32 rounding")
     else:
-        fit = _polish_form(built, max_bytes)
+        # a certified network without polish needs no polish data (its a priori bound covers the region)
+        fit = None if (built.certified and not built.polish.steps) else _polish_form(built, max_bytes)
+        if fit is None and not built.certified:
+            raise NotCertifiable("the network has no convergence certificate: its only certificates are the "
+                                 "polish's, whose data does not fit the budget; pass a larger --max-bytes")
         if fit is not None:
             chosen, kept = fit
             const, pol, fields, dims = _c_arrays(chosen)
@@ -940,8 +946,8 @@ def c_export(built, *, max_bytes=DEFAULT_MAX_BYTES, dtype="float64") -> CExport:
             emit, names = _dedupe(fields)
             form = "layers"
             wcet = _wcet_layers(built)
-            note = ("layers, certified exit and the a priori bound only: the polish's data does not fit "
-                    "the budget")
+            note = ("layers, certified exit and the a priori bound only: " + (
+                "the network has no polish" if not built.polish.steps else "the polish's data does not fit the budget"))
             nu = m
         source = _core_source(chosen, form, pol, const, names, emit, dims, n, m, p)
         data = _array_bytes(emit) + 16 * n

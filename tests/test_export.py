@@ -234,6 +234,7 @@ def test_c_export_of_a_state_constrained_network_matches_evaluate(tmp_path):
 # --------------------------------------------------------------------------
 
 BOX = (np.full(2, -200.0), np.full(2, 200.0))
+FLOAT_FLAGS = ["-Wdouble-promotion", "-fsingle-precision-constant"]
 
 
 @pytest.fixture(scope="module")
@@ -324,11 +325,13 @@ def test_c_export_stack_is_static_and_covered(seed_cached, tmp_path, opt):
     every function (at least any call chain) is within the export's stack_bytes."""
     from lurie_cert.export import c_export, write_c
 
-    for form_budget in (None, 40_000):
-        ex = c_export(seed_cached, max_bytes=form_budget)
-        out = tmp_path / f"c{form_budget}"
+    for form_budget, dtype in ((None, "float64"), (40_000, "float64"), (None, "float32")):
+        ex = c_export(seed_cached, max_bytes=form_budget, dtype=dtype)
+        out = tmp_path / f"c{form_budget}{dtype}"
         write_c(ex, out)
-        _, _, su = _object_size(out, opt)
+        total, bss, su = _object_size(out, opt, FLOAT_FLAGS if dtype == "float32" else ())
+        if opt == "-Os":
+            assert total <= ex.footprint_bytes and bss <= ex.workspace_bytes
         frames = [int(line.split("\t")[1]) for line in su]
         kinds = {line.split("\t")[2] for line in su}
         assert frames and sum(frames) <= ex.stack_bytes, (sum(frames), ex.stack_bytes)
@@ -359,9 +362,6 @@ def test_c_export_reports_worst_case_in_json_and_header(seed_cached, tmp_path, c
     for key, macro in (("layers", "LAYERS"), ("solves", "SOLVES")):
         assert f"#define LURIE_NET_WCET_{macro} {w[key]}\n" in header
     assert f"#define LURIE_NET_WCET_FLOPS {w['flops']}L\n" in header
-
-
-FLOAT_FLAGS = ["-Wdouble-promotion", "-fsingle-precision-constant"]
 
 
 @needs_cc

@@ -856,7 +856,7 @@ def _polish_form(built, max_bytes):
         return None
     k = 0 if cache is None else cache.n_sets
     if cache is not None and max_bytes is not None:
-        tables = cache_tables(built)
+        tables = _cache_tables(built)
         room = max_bytes - code - base
         lo, hi = 0, cache.n_sets  # the most sets whose tables fit the room left
         while lo < hi:
@@ -870,7 +870,7 @@ def _polish_form(built, max_bytes):
     return replace(built, cache=kept), (0 if kept is None else kept.n_sets)
 
 
-def cache_tables(built):
+def _cache_tables(built):
     """The C tables of the network's active-set cache (its law certificates attached), or None."""
     if built.cache is None:
         return None

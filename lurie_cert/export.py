@@ -10,6 +10,16 @@ polished, or uncertified (the caller's exact solver is the fallback).
 Compile with ``-DLURIE_NET_EARLY_EXIT=0`` for a fixed number of layers
 without polish (constant time).  The claim is in the header comment.
 
+:func:`c_export` fits the export into a footprint budget (code plus
+constant data): the active-set cache keeps its most frequent sets that
+fit, else the polish is dropped (the layers, the certified exit and the a
+priori bound remain).  No variable-length array and no recursion: every
+work array is static (``LC_STATIC_WORK`` in ``_polish_core.h``), so the
+stack is a small fixed figure.  It states the certified worst case per call
+(layers, active-set solves, flops, counted from the code's loops).
+``dtype="float32"`` writes a single-precision export whose bound includes
+the float32 rounding (docs/design-notes.md, 'The float32 export').
+
 ONNX (:func:`export_onnx`) writes a float64 model ``x`` (batch x n) ->
 ``u`` (batch x m, clipped onto the input bounds) unrolled to the fixed depth
 (no early exit and no polish: a batch graph has no per-row exit), from Gemm/MatMul/Add/Sub and Max/Min (a clip
@@ -976,12 +986,12 @@ def _float32_fields(built, const, pol):
     return out
 
 
-def c_source(built, **options) -> tuple[str, str, str | None]:
+def c_source(built, *, max_bytes=None, dtype="float64") -> tuple[str, str, str | None]:
     """``(header, source, core)`` text of the C export (``core``: ``lurie_polish_core.h``, None for float32).
 
-    ``options``: those of :func:`c_export` (``max_bytes``, ``dtype``).
+    No footprint budget unless ``max_bytes`` is given, as :func:`export_c`.
     """
-    ex = c_export(built, **options)
+    ex = c_export(built, max_bytes=max_bytes, dtype=dtype)
     return ex.header, ex.source, ex.core
 
 
@@ -1072,12 +1082,14 @@ def write_c(export, out_dir) -> tuple[Path, Path]:
     return h, c
 
 
-def export_c(built, out_dir, **options) -> tuple[Path, Path]:
+def export_c(built, out_dir, *, max_bytes=None, dtype="float64") -> tuple[Path, Path]:
     """Write the C export of ``built`` into ``out_dir``; returns the paths of the header and the source.
 
-    ``options``: those of :func:`c_export` (``max_bytes``, ``dtype``).
+    As :func:`c_export`, but with no footprint budget unless ``max_bytes`` is
+    given (the whole network file, as evaluate runs it); ``lurie-cert export``
+    applies :data:`DEFAULT_MAX_BYTES`.
     """
-    return write_c(c_export(built, **options), out_dir)
+    return write_c(c_export(built, max_bytes=max_bytes, dtype=dtype), out_dir)
 
 
 # --------------------------------------------------------------------------

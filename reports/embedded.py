@@ -149,12 +149,14 @@ def run_export(built, problem, V, R, dtype, work, budget):
     from lurie_cert.export import c_export, write_c
 
     row = {"dtype": dtype, "budget": budget}
-    try:
-        ex = c_export(built, max_bytes=budget, dtype=dtype)
-    except NotCertifiable as exc:
-        row["refused"] = str(exc)
-        ex = c_export(built, max_bytes=None, dtype=dtype)
-        row["budget"] = None
+    while True:  # the default budget, then doubled until the export fits (the refusal is reported)
+        try:
+            ex = c_export(built, max_bytes=budget, dtype=dtype)
+            break
+        except NotCertifiable as exc:
+            row.setdefault("refused", str(exc))
+            budget *= 2
+    row["budget"] = budget
     out = Path(work) / dtype
     if out.exists():
         shutil.rmtree(out)
@@ -210,8 +212,8 @@ def markdown(rows):
          "Written by `python reports/embedded.py` (every number in `embedded.json`). For every input-bounded",
          "problem of `examples/suite/`, over its state box: the network built at the tolerance shown",
          "(`lurie-cert build`, default objective unless *worst-case*), exported with `lurie-cert export --format c`",
-         "under the default budget of 262144 bytes (or, where it does not fit, without one: *refused* says",
-         "how much its smallest form needs), compiled with `gcc -Os -std=c99 -Wall -Wextra -pedantic -Werror",
+         "under the default budget of 262144 bytes (or, where it does not fit, under the budget doubled until",
+         "it fits: the row says so), compiled with `gcc -Os -std=c99 -Wall -Wextra -pedantic -Werror",
          "-Wvla` (float32: also `-Wdouble-promotion -fsingle-precision-constant`).", "",
          "*code+data*: `size` of the object (text + data); *est.*: the export's own figure (code an upper",
          "estimate, data exact); *stack*: the sum of every frame `gcc -fstack-usage` reports (all `static`),",
@@ -229,7 +231,7 @@ def markdown(rows):
     for r in rows:
         v, x = r["vertices"], r["random"]
         form = r["form"] + (" (worst-case build)" if r.get("objective") == "worst-case" else "")
-        refused = " refused at 262144" if "refused" in r else ""
+        refused = f" (refused at 262144; budget {r['budget']})" if "refused" in r else ""
         L.append(
             f"| {r['problem']} | {r['units']} | {r['tol']:g} | {r['dtype']} | {form} | "
             f"{r['cached_sets']} of {r['cache_sets_available']} | {r['measured']['size_text_plus_data']} "
@@ -239,8 +241,8 @@ def markdown(rows):
             f"{v['layers_mean']:.1f} | {x['cycles_median']:.0f} / {x['cycles_max']:.0f}, {x['layers_mean']:.1f} | "
             f"{100 * (v['certified'] * v['states'] + x['certified'] * x['states']) / (v['states'] + x['states']):.1f}% | "
             f"{v['unsound'] + x['unsound']} | {max(v['error_max'], x['error_max']):.2g} |")
-    L += ["", "A refused export (the budget cannot hold even its layers-only form) is reported with the bytes it",
-          "needs; `--max-bytes` larger than that exports it. The float32 form carries no polish (its certificates",
+    L += ["", "A refused export (the default budget cannot hold even its smallest form) is exported again with",
+          "the budget doubled until it fits; the row says which budget. The float32 form carries no polish (its certificates",
           "are derived for double rounding): its bound is the compensated a posteriori bound of",
           "docs/design-notes.md, 'The float32 export'; states it cannot certify return UNCERTIFIED.", ""]
     return "\n".join(L)

@@ -654,10 +654,19 @@ def _float32_source(built, const, pol, n, m, p):
  * round-to-nearest and no reassociation (no -ffast-math).  No polish, no active-set
  * cache: their certificates are derived for double rounding.
  */
+#include <float.h>
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
 #include "lurie_net.h"
+
+/* the compensated sums need float operations rounded to float, in program order */
+#ifdef __FAST_MATH__
+#error "lurie_net.c (float32) must not be compiled with -ffast-math: its bound relies on exact TwoSum"
+#endif
+#if defined(FLT_EVAL_METHOD) && FLT_EVAL_METHOD != 0
+#error "lurie_net.c (float32) needs float arithmetic evaluated in float (FLT_EVAL_METHOD 0)"
+#endif
 
 #ifndef LURIE_NET_EARLY_EXIT
 #define LURIE_NET_EARLY_EXIT 1

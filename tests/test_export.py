@@ -391,6 +391,10 @@ def test_c_export_float32(problem, tmp_path, gain):
     assert err.max() <= 1e-4
     assert cert.any()  # small states certify (the rounding grows with the state)
     assert np.all(layers <= built.depth)
+    # the compensated sums are exact only without reassociation: -ffast-math is refused at compile time
+    proc = subprocess.run([CC, *STRICT, "-O2", "-ffast-math", "-c", str(tmp_path / "c" / "lurie_net.c"), "-o",
+                           str(tmp_path / "fast.o")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "-ffast-math" in proc.stderr
 
 
 def test_c_export_float32_needs_a_certificate(tmp_path):

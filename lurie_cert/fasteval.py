@@ -74,6 +74,10 @@ class BatchResult:
     solves : (batch,) int32, active-set solves spent by the polish
     backend : "c" or "numpy"
     dtype : "float64" or "float32"
+    infeasible : (batch,) bool, states proven infeasible from the state alone (a row of the
+        QP that no input can move, or a two-sided bound with lo(x) > hi(x)); their bound is
+        inf.  Other infeasible states also get ``bound = inf`` (no certificate proves
+        feasibility there), and only an exact solver tells them from uncertified ones.
     """
 
     U: np.ndarray
@@ -84,6 +88,11 @@ class BatchResult:
     solves: np.ndarray
     backend: str
     dtype: str
+    infeasible: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.infeasible is None:
+            object.__setattr__(self, "infeasible", np.zeros(self.bound.shape[0], dtype=bool))
 
     def uncertified(self, tol) -> np.ndarray:
         """States whose bound is above ``tol``."""
@@ -100,7 +109,7 @@ class BatchResult:
         """Strict-JSON data (an infinite bound is "inf")."""
         return jsonable({"U": self.U, "layers": self.layers, "bound": self.bound, "inside": self.inside,
                          "polished": self.polished, "solves": self.solves, "backend": self.backend,
-                         "dtype": self.dtype})
+                         "dtype": self.dtype, "infeasible": self.infeasible})
 
 
 # --------------------------------------------------------------------------
@@ -319,13 +328,21 @@ def evaluate_batch(built, X, *, tol=None, early_exit=True, dtype=np.float64, chu
             sl = slice(start, start + chunk)
             U[sl], layers[sl], bound[sl], polished[sl], solves[sl] = _numpy_chunk(
                 built, const, X[sl], inside[sl], tol, early_exit, dtype, steps)
-        return BatchResult(U, layers, bound, inside, polished.astype(bool), solves, "numpy", dtype.name)
-    if backend == "c-scalar" and dtype != np.float64:
-        raise InputError("the scalar C path (that of the C export) runs in float64 only")
-    _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads, steps,
-            U, layers, bound, polished, solves, scalar=backend == "c-scalar")
-    return BatchResult(U, layers, bound, inside, polished.astype(bool), solves,
-                       "c-scalar" if backend == "c-scalar" else "c", dtype.name)
+        name = "numpy"
+    else:
+        if backend == "c-scalar" and dtype != np.float64:
+            raise InputError("the scalar C path (that of the C export) runs in float64 only")
+        _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads, steps,
+                U, layers, bound, polished, solves, scalar=backend == "c-scalar")
+        name = "c-scalar" if backend == "c-scalar" else "c"
+    # Every bound above is about the QP of the network's units.  It is the MPC's only where the
+    # conditions on x alone hold (Polisher.state_feasibility); elsewhere no bound is given, whatever
+    # the backend (the kernel's own certificates cover the units, this covers the rest).
+    proven, refuted = const["polisher"].state_feasibility(X)
+    bound[~proven] = np.inf
+    polished[~proven] = 0
+    return BatchResult(U, layers, bound, inside, polished.astype(bool), solves, name, dtype.name,
+                       infeasible=refuted)
 
 
 def _c_eval(lib, built, const, X, inside, tol, early_exit, dtype, chunk, threads, steps,
@@ -469,14 +486,19 @@ def _numpy_chunk(built, const, X, inside, tol, early_exit, dtype, steps):
         return S @ B1 + za if k_zero else Va @ A1 + S @ B1 + za
 
     def finish(ids, V, b_lip, at_cap):
-        """Output of the states ``ids`` at iterate ``V`` with their Lipschitz bound (or inf)."""
-        S = (V - np.clip(V, lo[ids], hi[ids])).astype(np.float64)
+        """Output of the states ``ids`` at iterate ``V`` with their Lipschitz bound (or inf).
+
+        The output map runs in float64 from the iterate and the float64 thresholds: it is the
+        map whose error the bounds are about (float32 thresholds would move σ by ``|t| eps32``).
+        """
+        V64 = V.astype(np.float64)
+        S = V64 - np.clip(V64, lo64[ids], hi64[ids])
         Ub, b_gap = pol.certify(X[ids], S, tol=tol) if at_cap else (None, None)
         Ufull = X[ids] @ net.Yf.T + S @ net.Wf.T
         b = np.asarray(b_lip, dtype=np.float64)
         if dtype == np.float32 and certified:
-            b = np.where(np.isfinite(b), _honest_bound(const, X[ids], V.astype(np.float64), lo64[ids],
-                                                       hi64[ids]), b)
+            b = np.where(np.isfinite(b), _honest_bound(const, X[ids], V64, lo64[ids], hi64[ids])
+                         + _output_rounding(net, X[ids], S), b)
         if at_cap:
             if certified and dtype == np.float64:  # the a priori bound is for exact layers, not float32
                 b = np.where(inside[ids], np.minimum(b, eb), b)
@@ -497,11 +519,12 @@ def _numpy_chunk(built, const, X, inside, tol, early_exit, dtype, steps):
         b = factor * np.linalg.norm((Vn - V) @ R, axis=1) if certified else np.full(N, np.inf)
         if certified:
             b = np.where(inside, eb, b)
-        S = (Vn - np.clip(Vn, lo, hi)).astype(np.float64)
+        V64 = Vn.astype(np.float64)
+        S = V64 - np.clip(V64, lo64, hi64)
         U[:] = pol.project_first(X @ net.Yf.T + S @ net.Wf.T)
         bound[:] = b
         if dtype == np.float32 and certified:
-            bound[:] = _honest_bound(const, X, Vn.astype(np.float64), lo64, hi64)
+            bound[:] = _honest_bound(const, X, V64, lo64, hi64) + _output_rounding(net, X, S)
         return U, layers, bound, polished, solves
     idx = np.arange(N)
     last = np.full((N, p), 2, dtype=np.int8)  # the last active set polished (none yet)
@@ -551,7 +574,15 @@ def _honest_bound(const, X, W, lo, hi):
     TW = S @ const["B1"] + X @ const["C1"] + const["c0"]
     if not const["kzero"]:
         TW = TW + W @ const["A1"]
-    return const["factor1"] * np.linalg.norm((TW - W) @ const["R"], axis=1)
+    return const["factor1"] * np.linalg.norm((TW - W) @ const["R"], axis=1) * (1 + 1e-12)
+
+
+def _output_rounding(net, X, S):
+    """Rounding of the float64 output map ``Y_f x + W_f σ`` (first move): ``γ_k Σ |terms|``, max over moves."""
+    m = net.m
+    mag = np.abs(X) @ np.abs(np.asarray(net.Yf)[:m]).T + np.abs(S) @ np.abs(np.asarray(net.Wf)[:m]).T
+    k = X.shape[1] + S.shape[1] + 2
+    return mag.max(axis=1) * k * 2.220446049250313e-16 * 1.01
 
 
 def float32_error_effect(built, X, U32, *, sample=20000, seed=0, tol=None, backend="auto") -> tuple[float, int]:

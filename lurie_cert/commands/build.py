@@ -37,6 +37,10 @@ def register(sub):
                         "the least certified worst-case work, depth x layer cost + every polish attempt "
                         "(real-time deployment; no polish is a candidate) (default: mean)")
     add_soft(p)
+    p.add_argument("--feasible-part", action="store_true",
+                   help="build over the feasible part of the box: sampled states where the MPC has no "
+                        "feasible input sequence are dropped (default: they make the build fail); the "
+                        "result reports the feasible fraction, measured on the samples")
     p.add_argument("--sign", metavar="KEY.pem", help="sign the file with this Ed25519 private key "
                                                      "(needs the 'sign' extra; default: unsigned)")
     add_json(p)
@@ -54,7 +58,7 @@ def run(args):
     lo, hi = parse_box(args.state_box, problem.n)
     res = build_network(problem, tol=args.tol, box_lo=lo, box_hi=hi, structure=args.structure,
                         scaling=args.scaling, check_samples=args.samples, seed=args.seed,
-                        soft=args.soft, objective=args.objective,
+                        soft=args.soft, feasible_part=args.feasible_part, objective=args.objective,
                         progress=progress_printer())
     save_network(args.out, res.built, sign_key=args.sign)
     data = {**res.to_json(), **_certificate_fields(res.built), "out": args.out, "signed": bool(args.sign)}

@@ -442,7 +442,9 @@ def _header(built, form, dtype, m, n, p, sizes, wcet, note):
  * Status: LURIE_NET_CERTIFIED (bound <= tolerance, by the network's certificate),
  * LURIE_NET_POLISHED (certified exact by the verified polish), or
  * LURIE_NET_UNCERTIFIED (no bound within the tolerance at the cap: fall back to an
- * exact QP solve of your own; u is then the network's output, inside the input bounds).
+ * exact QP solve of your own; u is then the network's output, inside the input bounds), or
+ * LURIE_NET_INFEASIBLE (proven from x alone: no input sequence meets the constraints;
+ * bound INFINITY, u the network's output, inside the input bounds, with no meaning).
  *
  * Form: {form}; {note}
  * Footprint (bytes): code <= {sizes['code']} (estimate, gcc -Os), constant data {sizes['data']}
@@ -463,6 +465,7 @@ def _header(built, form, dtype, m, n, p, sizes, wcet, note):
 #define LURIE_NET_CERTIFIED 0
 #define LURIE_NET_POLISHED 1
 #define LURIE_NET_UNCERTIFIED 2
+#define LURIE_NET_INFEASIBLE 3
 
 #define LURIE_NET_WCET_LAYERS {wcet['layers']}
 #define LURIE_NET_WCET_SOLVES {wcet['solves']}
@@ -489,12 +492,57 @@ int lurie_net_solves(void);
 """
 
 
+def _feasibility_parts(pol, n):
+    """Arrays and C text of the state-only checks (double): the rows of G that are identically zero,
+    S_r x + w_r >= 0, and the width hi(x) - lo(x) >= 0 of every two-sided unit, each proven beyond
+    its rounding (Polisher.state_feasibility).  ln_feasible returns 1 proven, 0 undecided, -1 refuted."""
+    zS = np.asarray(pol.zero_S, dtype=float).reshape(-1, n)
+    zw = np.asarray(pol.zero_w, dtype=float).reshape(-1)
+    wu = np.asarray(pol.width_units, dtype=np.int32).reshape(-1)
+    arrays = {}
+    body = ["    int proven = 1, k;", "    for (k = 0; k < N_STATES; k++)", "        if (!isfinite(x[k])) return 0;"]
+    if zw.size:
+        arrays.update(zero_S=("double", zS), zero_w=("double", zw))
+        body += [f"    for (int r = 0; r < {zw.size}; r++) {{",
+                 "        double sl = ln_zero_w[r], e = fabs(ln_zero_w[r]);",
+                 "        for (k = 0; k < N_STATES; k++) {",
+                 "            sl += ln_zero_S[r * N_STATES + k] * x[k];",
+                 "            e += fabs(ln_zero_S[r * N_STATES + k]) * fabs(x[k]);",
+                 "        }",
+                 "        e *= LN_GAMMA;",
+                 "        if (sl < -e) return -1;",
+                 "        if (!(sl >= e)) proven = 0;",
+                 "    }"]
+    if wu.size:
+        arrays["width"] = ("int32_t", wu)
+        body += [f"    for (int q = 0; q < {wu.size}; q++) {{",
+                 "        const int i = ln_width[q];",
+                 "        double lo = ln_w.lo0[i], hi = ln_w.hi0[i], e = 0, width;",
+                 "        for (k = 0; k < N_STATES; k++) {",
+                 "            lo += ln_w.lox[i * N_STATES + k] * x[k];",
+                 "            hi += ln_w.hix[i * N_STATES + k] * x[k];",
+                 "            e += fabs(x[k]) * (fabs(ln_w.lox[i * N_STATES + k]) + fabs(ln_w.hix[i * N_STATES + k]));",
+                 "        }",
+                 "        e = LN_GAMMA * (fabs(lo) + fabs(hi) + e);",
+                 "        width = hi - lo;",
+                 "        if (width < -e) return -1;",
+                 "        if (!(width >= e)) proven = 0;",
+                 "    }"]
+    body.append("    return proven;")
+    text = (f"#define N_STATES {n}\n#define LN_GAMMA {_g(pol.gamma)}\n\n"
+            "/* What the units leave out, from x alone: 1 proven feasible, 0 undecided, -1 infeasible. */\n"
+            "static int ln_feasible(const double *x)\n{\n" + "\n".join(body) + "\n}\n")
+    return arrays, text
+
+
 def _core_source(built, form, pol, const, names, emit, dims, n, m, p):
     comment = "\n".join(" * " + line for line in certificate_lines(built))
     sched = built.polish
     polish = form == "polish"
     nu = pol.H.shape[0] if polish else m
-    arrays = "\n".join(_c_array(name, a, ct) for name, (ct, a) in emit.items())
+    feas_arrays, feas_text = _feasibility_parts(pol, n)
+    arrays = "\n".join([*(_c_array(name, a, ct) for name, (ct, a) in emit.items()),
+                        *(_c_array(f"ln_{k}", a, ct) for k, (ct, a) in feas_arrays.items())])
     fields = ", ".join(f".{k} = {v}" for k, v in names.items())
     if polish:
         nH, nF, nG = pol.norms
@@ -546,16 +594,23 @@ static const lc_dims ln_d = {{
 static int ln_last_layers = 0;
 static int ln_last_solves = 0;
 
+{feas_text}
 int lurie_net_evaluate(const double *x, double *u, double *bound)
 {{
     double b = INFINITY;
-    int inside = 1, polished = 0, k;
+    int inside = 1, polished = 0, k, feasible;
     int32_t solves = 0;
     for (k = 0; k < {n}; k++)
         if (!(x[k] >= ln_region_lo[k] - 1e-12 && x[k] <= ln_region_hi[k] + 1e-12)) inside = 0;
     ln_last_layers = lc_eval_one(&ln_d, &ln_w, x, inside, u, &b, &polished, &solves);
     ln_last_solves = (int)solves;
+    /* every bound above is about the QP of the units: the MPC's only where the state-only
+     * conditions hold (proven with their rounding); never a bound elsewhere */
+    feasible = ln_feasible(x);
+    if (feasible <= 0) b = INFINITY;
     if (bound != NULL) *bound = b;
+    if (feasible < 0) return LURIE_NET_INFEASIBLE;
+    if (feasible == 0) return LURIE_NET_UNCERTIFIED;
     if (polished) return LURIE_NET_POLISHED;
     return b <= {_g(built.tol)} ? LURIE_NET_CERTIFIED : LURIE_NET_UNCERTIFIED;
 }}
@@ -620,12 +675,50 @@ def _split32(a):
 def _float32_emit(built, const, pol):
     """The float32 form's arrays: each weight as a float pair hi + lo (L and the input bounds: hi only)."""
     fields = {}
-    for k, v in _float32_fields(built, const, pol).items():
+    extra = {}
+    if np.asarray(pol.zero_w).size:
+        extra = {"zero_S": np.asarray(pol.zero_S, dtype=float), "zero_w": np.asarray(pol.zero_w, dtype=float)}
+    if np.asarray(pol.width_units).size:
+        fields["width"] = ("int32_t", np.asarray(pol.width_units, dtype=np.int32))
+    for k, v in {**_float32_fields(built, const, pol), **extra}.items():
         hi, lo = _split32(v)
         fields[k] = ("float", hi)
         if k not in ("L", "first_lo", "first_hi"):
             fields[k + "_lo"] = ("float", lo)
     return _dedupe(fields)
+
+
+def _feasibility_text32(pol):
+    """The state-only checks in float (compensated, as the bound): 1 proven, 0 undecided, -1 refuted."""
+    nz, nw = int(np.asarray(pol.zero_w).size), int(np.asarray(pol.width_units).size)
+    body = ["    int proven = 1, k;", "    (void)k;", "    for (k = 0; k < N; k++)",
+            "        if (!isfinite(x[k])) return 0;"]
+    if nz:
+        body += [f"    for (int r = 0; r < {nz}; r++) {{",
+                 "        ln_acc acc = {0.0f, 0.0f, 0.0f};",
+                 "        float sl, e;",
+                 "        ln_add(&acc, 1.0f, W_zero_w[r]);",
+                 "        ln_add(&acc, 1.0f, W_zero_w_lo[r]);",
+                 "        for (k = 0; k < N; k++) {",
+                 "            ln_add(&acc, x[k], W_zero_S[r * N + k]);",
+                 "            ln_add(&acc, x[k], W_zero_S_lo[r * N + k]);",
+                 "        }",
+                 "        sl = acc.p + acc.s;",
+                 "        e = U2 * fabsf(sl) + C2 * acc.mag + ETA;",
+                 "        if (sl < -e) return -1;",
+                 "        if (!(sl >= e)) proven = 0;",
+                 "    }"]
+    if nw:
+        body += [f"    for (int q = 0; q < {nw}; q++) {{",
+                 "        const int i = W_width[q];",
+                 "        const float t1 = hi[i] - lo[i], t2 = hi2[i] - lo2[i], width = t1 + t2;",
+                 "        const float e = 2.0f * dthr[i] + U2 * (fabsf(t1) + fabsf(t2) + fabsf(width));",
+                 "        if (width < -e) return -1;",
+                 "        if (!(width >= e)) proven = 0;",
+                 "    }"]
+    body.append("    return proven;")
+    return ("/* What the units leave out, from x alone: 1 proven feasible, 0 undecided, -1 infeasible. */\n"
+            "static int ln_feasible(const LURIE_NET_REAL *x)\n{\n" + "\n".join(body) + "\n}\n")
 
 
 def _float32_source(built, const, pol, n, m, p):
@@ -637,6 +730,7 @@ def _float32_source(built, const, pol, n, m, p):
     aliases = "\n".join(f"#define W_{k} {v}" for k, v in names.items())
     c = _float32_constants(built, const, pol)
     consts = "\n".join(f"#define {k} {_f(v)}" for k, v in c.items())
+    feas = _feasibility_text32(pol)
     a1 = "" if kzero else "                acc += v[k] * W_A1[k * P + i];\n"
     a1c = "" if kzero else ("            ln_add(&acc, w[k], W_A1[k * P + i]);\n"
                             "            ln_add(&acc, w[k], W_A1_lo[k * P + i]);\n")
@@ -785,10 +879,11 @@ static float ln_bound(const float *x, const float *w, LURIE_NET_REAL *u)
     return (FACTOR1 * (NORM * sqrtf(nr) + NORM_R * sqrtf(rr) + NORM_E * sqrtf(ee)) + ue) * FINAL;
 }}
 
+{feas}
 int lurie_net_evaluate(const LURIE_NET_REAL *x, LURIE_NET_REAL *u, LURIE_NET_REAL *bound)
 {{
     float b = INFINITY;
-    int i, k, j, next = 1, gap = 1;
+    int i, k, j, next = 1, gap = 1, feasible;
     for (i = 0; i < P; i++) {{   /* thresholds (pairs, compensated) and zeta (float, for the layers) */
         ln_acc al = {{0.0f, 0.0f, 0.0f}}, ah = {{0.0f, 0.0f, 0.0f}};
         float zz = W_c0[i];
@@ -815,6 +910,7 @@ int lurie_net_evaluate(const LURIE_NET_REAL *x, LURIE_NET_REAL *u, LURIE_NET_REA
         z[i] = zz;
         v[i] = 0.0f;
     }}
+    feasible = ln_feasible(x);
     for (j = 1; j <= DEPTH; j++) {{
         const int cap = (j == DEPTH);
         float ss = 0.0f;
@@ -844,7 +940,9 @@ int lurie_net_evaluate(const LURIE_NET_REAL *x, LURIE_NET_REAL *u, LURIE_NET_REA
             gap *= 2;
         }}
     }}
+    if (feasible <= 0) b = INFINITY;   /* the units' QP is the MPC's only where x passes the checks */
     if (bound != NULL) *bound = b;
+    if (feasible < 0) return LURIE_NET_INFEASIBLE;
     return b <= TOL ? LURIE_NET_CERTIFIED : LURIE_NET_UNCERTIFIED;
 }}
 
@@ -868,7 +966,8 @@ void lurie_net_control(const LURIE_NET_REAL *x, LURIE_NET_REAL *u)
 def _polish_form(built, max_bytes):
     """``(built with the cache that fits, CExport pieces)`` of the polish form, or None if it cannot fit."""
     const, pol, fields, dims = _c_arrays(replace(built, cache=None))
-    base = _array_bytes(_dedupe(fields)[0]) + 16 * built.net.n  # + the region's box
+    base = (_array_bytes(_dedupe(fields)[0]) + _array_bytes(_feasibility_parts(pol, built.net.n)[0])
+            + 16 * built.net.n)  # + the state-only checks and the region's box
     code = _CODE_BYTES["polish"]
     cache = built.cache
     if max_bytes is not None and code + base > max_bytes:
@@ -969,7 +1068,7 @@ def c_export(built, *, max_bytes=DEFAULT_MAX_BYTES, dtype="float64") -> CExport:
                 "the network has no polish" if not built.polish.steps else "the polish's data does not fit the budget"))
             nu = m
         source = _core_source(chosen, form, pol, const, names, emit, dims, n, m, p)
-        data = _array_bytes(emit) + 16 * n
+        data = _array_bytes(emit) + _array_bytes(_feasibility_parts(pol, n)[0]) + 16 * n
         core = (Path(__file__).with_name("_polish_core.h")).read_text()
         workspace = _workspace(form, p, n, nu, m, dims["cwords"])
     code = _CODE_BYTES[form]

@@ -418,3 +418,55 @@ def test_build_objective_worst_case_on_the_seed(problem):
                         objective="worst-case")
     assert res.built.depth <= 30 and res.to_json()["objective"] == "worst-case"
     assert res.chosen["worst_work"] <= min(r["worst_work"] for r in res.candidates if "worst_work" in r)
+
+
+@needs_cc
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_c_export_infeasible_states_get_no_bound(tmp_path, dtype):
+    """A QP row no input can move (here x_1 <= 100) is checked from the state alone: beyond it the
+    export says LURIE_NET_INFEASIBLE with an infinite bound, as evaluate; at it, no bound either."""
+    from _net_helpers import circle_network
+
+    from lurie_cert.fasteval import evaluate_batch
+    from lurie_cert.io import load_problem
+    from lurie_cert.mpc import QP, as_qp
+
+    qp0 = as_qp(load_problem(ROOT / "examples" / "paper.toml"))
+    qp = QP(H=qp0.H, F=qp0.F, G=np.vstack([qp0.G, np.zeros((1, qp0.nu))]),
+            S_u=np.vstack([qp0.S_u, [[-0.01, 0.0]]]), w=np.r_[qp0.w, 1.0], m=qp0.m)
+    assert list(qp.state_only_rows) == [qp0.G.shape[0]]
+    built = circle_network(qp, gain="zero", tol=1e-6 if dtype == "float64" else 1e-4)
+    export_c(built, tmp_path / "c", dtype=dtype)
+    X = np.vstack([np.random.default_rng(3).uniform(-200, 200, (300, 2)), [[100.0, 0.0], [100.5, 1.0]]])
+    layers, status, bound, U = _compile_and_run(tmp_path / "c", X, FLOAT_FLAGS if dtype == "float32" else ())
+    ref = evaluate_batch(built, X)
+    assert ref.infeasible.any() and (~ref.infeasible).any()
+    np.testing.assert_array_equal(status == 3, ref.infeasible)
+    assert np.all(np.isinf(bound[ref.infeasible])) and np.isinf(bound[-2])  # x_1 = 100: not proven either way
+    assert status[-2] == 2 and status[-1] == 3
+    feasible = ~ref.infeasible & (X[:, 0] < 99)
+    assert np.all(status[feasible] != 3)
+    if dtype == "float64":
+        assert np.all(status[feasible] == 0)
+
+
+@needs_cc
+def test_c_export_two_sided_state_bounds_match_evaluate(tmp_path):
+    """Two-sided state bounds merge into units whose width lo(x) <= hi(x) the export checks too."""
+    from lurie_cert.build import build_network
+    from lurie_cert.fasteval import evaluate_batch
+    from lurie_cert.mpc import MPCProblem
+    from lurie_cert.polish import Polisher
+
+    problem = MPCProblem.from_arrays([[1.0, 1.0], [0.0, 1.0]], [[0.0], [1.0]], np.diag([1.0, 0.0]), [[0.1]],
+                                     N=5, u_min=-1, u_max=1, x_min=[-np.inf, -1.0], x_max=[np.inf, 1.0])
+    lo, hi = np.array([-4.0, -0.8]), np.array([4.0, 0.8])
+    built = build_network(problem, tol=1e-6, box_lo=lo, box_hi=hi, check_samples=100, cache_samples=300).built
+    assert Polisher(built.net).width_units.size > 0
+    export_c(built, tmp_path / "c")
+    X = np.random.default_rng(8).uniform(lo, hi, size=(150, 2))
+    layers, status, bound, U = _compile_and_run(tmp_path / "c", X)
+    ref = evaluate_batch(built, X)
+    assert np.abs(U - ref.U).max() <= 1e-9
+    np.testing.assert_array_equal(status == 3, ref.infeasible)
+    assert _close_bounds(bound, ref.bound, built.tol)

@@ -272,6 +272,17 @@ def _law_flops(n, m, k, q):
     return 2 * n + 2 + k * (2 * n + 6) + q * (2 * n + 6) + m * (2 * n + 5) + 4
 
 
+def _feasibility_flops(net, compensated=False):
+    """The state-only checks (ln_feasible): the zero rows' slacks and the two-sided units' widths."""
+    from .polish import Polisher
+
+    pol = Polisher(net)
+    n = net.n
+    nz, nw = int(np.asarray(pol.zero_w).size), int(np.asarray(pol.width_units).size)
+    per_row = 8 * (2 + 2 * n) + 6 if compensated else 4 * n + 6
+    return nz * per_row + nw * (8 if compensated else 6 * n + 8)
+
+
 def _wcet_polish(built, dims, tables):
     net, pol = built.net, None
     n, p, m = net.n, net.n_units, net.m
@@ -294,7 +305,7 @@ def _wcet_polish(built, dims, tables):
         per_call += 4 * p * dims["cwords"] + cper * (law + loc) + certify
         solves_per_call += 1
     flops = (8 * p * n + depth * (_layer_flops(p, kzero, built.certified) + p)
-             + calls * (p + per_call) + 2 * _output_flops(n, p, m) + certify)
+             + calls * (p + per_call) + 2 * _output_flops(n, p, m) + certify + _feasibility_flops(net))
     return {"layers": depth, "solves": calls * solves_per_call, "flops": int(flops)}
 
 
@@ -303,7 +314,8 @@ def _wcet_layers(built):
     n, p, m = net.n, net.n_units, net.m
     kzero = not np.any(built.gain)
     depth = int(built.depth)
-    flops = 4 * p * n + 2 * p * n + depth * _layer_flops(p, kzero, built.certified) + _output_flops(n, p, m)
+    flops = (4 * p * n + 2 * p * n + depth * _layer_flops(p, kzero, built.certified) + _output_flops(n, p, m)
+             + _feasibility_flops(net))
     return {"layers": depth, "solves": 0, "flops": int(flops)}
 
 
@@ -317,7 +329,7 @@ def _wcet_float32(built):
     check = (16 * p + p * (add * terms + 2 * p + 8) + 3 * p * (p + 1) + 6 * p + 8
              + m * (add * (2 * n + 4 * p) + 2 * p + 12) + 12)
     per_state = p * (add * (4 + 4 * n) + 2 * n + 12)
-    flops = per_state + depth * (_layer_flops(p, kzero, True) + p + check)
+    flops = per_state + depth * (_layer_flops(p, kzero, True) + p + check) + _feasibility_flops(net, True)
     return {"layers": depth, "solves": 0, "flops": int(flops)}
 
 

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ._util import check_choice
+from ._util import check_choice, format_state
 from .bounds import apriori_depth, box_vertices
 from .errors import InfeasibleStateError, InputError, NotCertifiable
 from .netfile import BuiltNetwork, PolishSchedule
@@ -517,6 +517,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
     say(f"build: exact MPC at {X.shape[0] + n_cache} sampled states")
     sol = solve_exact(qp, X)
     feasible_info = None
+    kept_vertices = None
     if feasible_part:
         feas = np.asarray(sol.feasible)
         n_vert = X.shape[0] - int(check_samples)
@@ -526,6 +527,7 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
                                  "that meets its constraints anywhere in it ('lurie-cert feasible-set' "
                                  "computes the feasible states' region)")
         say(f"build: {int(feas.sum())} of {feas.size} sampled states are feasible; building over them")
+        kept_vertices = int(feas[:n_vert].sum())
         X, sol = X[feas], solve_exact(qp, X[feas])
         feasible_info = {"feasible_fraction": frac,
                          "feasible_fraction_scope": f"measured on {int(check_samples)} random states of the box",
@@ -536,10 +538,9 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
             Xc, Vc = Xc[np.asarray(csol.feasible)], Vc[np.asarray(csol.feasible)]
     elif not np.all(sol.feasible):
         bad = np.flatnonzero(~np.asarray(sol.feasible))
-        x0 = ", ".join(f"{v:.6g}" for v in X[bad[0]][:8])
         raise InfeasibleStateError(
             f"{bad.size} of {X.shape[0]} sampled states of the box are infeasible (the MPC has no input "
-            f"sequence that meets its constraints there), first: state {bad[0]} (0-based) x = [{x0}]; use "
+            f"sequence that meets its constraints there), first: state {bad[0]} (0-based) x = {format_state(X[bad[0]])}; use "
             f"--feasible-part to build over the feasible part of the box, or 'lurie-cert feasible-set' to "
             f"find a region of feasible states", states=bad)
     U_star = _Reference(qp, X, sol.u)
@@ -598,8 +599,8 @@ def build_network(problem, *, tol, box_lo, box_hi, formulation="merged", scaling
             ok_rows.append((row, cand, res, err))
         return row["work"] if row["uncertified"] == 0 else np.inf
 
-    n_vert = vertices.shape[0]
-    measure_rows = np.arange(n_vert, n_vert + min(int(check_samples), 1000))
+    n_vert = vertices.shape[0] if kept_vertices is None else kept_vertices
+    measure_rows = np.arange(n_vert, min(X.shape[0], n_vert + min(int(check_samples), 1000)))
     if measure_rows.size == 0:
         measure_rows = np.arange(X.shape[0])
     say(f"build: measuring the work of each candidate on {measure_rows.size} sampled states")

@@ -51,7 +51,15 @@ def lp_violation(qp, x):
 
 
 def reference(qp, x):
-    """``(u*, ok)``: DAQP's solution refined on its active set (None if DAQP finds none)."""
+    """u*, from DAQP's active set completed and refined here (None where no verified optimum is found).
+
+    DAQP solves to its own tolerance (a row may be violated by 1e-9), so its
+    active set is the start of a small primal-dual active-set iteration: the
+    equality-constrained QP of the set is solved, with two refinement steps
+    whose residuals are in extended precision, violated rows join the set and
+    rows with a negative multiplier leave it, until the point is feasible to
+    1e-12 and its multipliers are non-negative: the KKT conditions, checked.
+    """
     from ctypes import c_int
 
     H, F, G = (np.array(a, dtype=float) for a in (qp.H, qp.F, qp.G))
@@ -64,29 +72,56 @@ def reference(qp, x):
                                   np.zeros(nu + c, dtype=c_int))
     if flag != 1:
         return None
-    lam = np.asarray(info["lam"])[nu:]
-    A = np.flatnonzero(lam > 0)
-    if A.size and np.linalg.matrix_rank(G[A]) < A.size:
-        return np.asarray(u)  # degenerate: DAQP's own point
-    K = np.block([[2 * H, G[A].T], [G[A], np.zeros((A.size, A.size))]])
-    rhs = np.r_[-2 * F @ x, b[A]]
-    z = np.linalg.solve(K, rhs)
+    scale = max(1.0, np.abs(b).max())
+    A = set(np.flatnonzero(np.asarray(info["lam"])[nu:] > 0).tolist())
     ld = np.longdouble
-    for _ in range(3):
-        zl = z.astype(ld)
-        top = -2 * (F.astype(ld) @ x.astype(ld)) - 2 * (H.astype(ld) @ zl[:nu]) - G[A].T.astype(ld) @ zl[nu:]
-        bot = b[A].astype(ld) - G[A].astype(ld) @ zl[:nu]
-        z = z + np.linalg.solve(K, np.asarray(np.r_[top, bot], dtype=float))
-    ur, lr = z[:nu], z[nu:]
-    if np.all(b - G @ ur >= -1e-9 * max(1.0, np.abs(b).max())) and np.all(lr >= -1e-9):
-        return ur
-    return np.asarray(u)
+    for _ in range(20):
+        Ai = np.array(sorted(A), dtype=int)
+        if Ai.size and np.linalg.matrix_rank(G[Ai]) < Ai.size:
+            return None  # dependent active rows: no unique multipliers to check
+        K = np.block([[2 * H, G[Ai].T], [G[Ai], np.zeros((Ai.size, Ai.size))]])
+        z = np.linalg.solve(K, np.r_[-2 * F @ x, b[Ai]])
+        for _ in range(2):
+            zl = z.astype(ld)
+            top = -2 * (F.astype(ld) @ x.astype(ld)) - 2 * (H.astype(ld) @ zl[:nu]) - G[Ai].T.astype(ld) @ zl[nu:]
+            bot = b[Ai].astype(ld) - G[Ai].astype(ld) @ zl[:nu]
+            z = z + np.linalg.solve(K, np.asarray(np.r_[top, bot], dtype=float))
+        ur, lr = z[:nu], z[nu:]
+        slack = b - G @ ur
+        viol = [int(i) for i in np.flatnonzero(slack < -1e-12 * scale) if i not in A]
+        neg = [int(Ai[k]) for k in np.flatnonzero(lr < -1e-12 * max(1.0, np.abs(lr).max(initial=0)))]
+        if not viol and not neg:
+            return ur
+        if viol:
+            A.add(viol[int(np.argmin(slack[viol]))])
+        else:
+            A.discard(neg[0])
+    return None
 
 
 # --------------------------------------------------------------------------
 # random problems
 # --------------------------------------------------------------------------
+def random_qp(rng):
+    """A raw QP with general state-dependent rows, some exactly zero, doubled or nearly parallel."""
+    n, nu = int(rng.integers(2, 5)), int(rng.integers(2, 7))
+    c = int(rng.integers(nu, 3 * nu + 2))
+    M = rng.standard_normal((nu, nu))
+    H = M @ M.T + 0.1 * np.eye(nu)
+    F = rng.standard_normal((nu, n))
+    G = rng.standard_normal((c, nu))
+    G[-1] = -2.0 * G[0]                  # an exact opposite pair (merges)
+    G[-2] = G[1] * (1 + 1e-13)           # nearly parallel to row 1 (must not merge)
+    if rng.random() < 0.5:
+        G[-3] = 0.0                      # a row no input moves
+    S = rng.standard_normal((c, n)) * (rng.random((c, 1)) < 0.6)
+    w = rng.uniform(0.2, 2, c)
+    return QP.from_arrays(H, F, G, S, w, m=1)
+
+
 def random_problem(rng, kind):
+    if kind == "general":
+        return random_qp(rng)
     n = int(rng.integers(2, 5))
     m = int(rng.integers(1, 3)) if kind != "parallel" else 1
     N = int(rng.integers(3, 9))
@@ -181,10 +216,10 @@ def check(qp, res, X, tol_ref=1e-13):
     return false_feasible, unsound, checked
 
 
-KINDS = ["input", "state", "state", "parallel", "degenerate"]
+KINDS = ["input", "state", "state", "parallel", "degenerate", "general"]
 
 
-@pytest.mark.parametrize("seed", range(10))
+@pytest.mark.parametrize("seed", range(12))
 def test_no_false_bound_on_random_problems(seed):
     rng = np.random.default_rng(1000 + seed)
     kind = KINDS[seed % len(KINDS)]
@@ -194,7 +229,7 @@ def test_no_false_bound_on_random_problems(seed):
     box = 0.2
     try:
         built = build_network(problem, tol=TOL, box_lo=np.full(n, -box), box_hi=np.full(n, box),
-                              check_samples=150, cache_samples=300, seed=seed).built
+                              check_samples=150, cache_samples=300, seed=seed, feasible_part=True).built
     except LurieCertError as exc:  # a refusal is not a false certificate; say why in the log
         pytest.skip(f"build refused ({kind}): {exc}")
     X = adversarial_states(qp, rng, box)

@@ -218,12 +218,12 @@ def _layers_arrays(built):
     """The arrays of the layers-only form: layers, Lipschitz exit, thresholds, the first move."""
     from .fasteval import _constants
 
+    from .polish import Polisher
+
     const = _constants(built)
     net = built.net
     p, m = net.n_units, net.m
     Ld = const["L"] if built.certified else np.eye(p)
-    from .polish import Polisher
-
     pol = Polisher(net)
     kzero = bool(const["kzero"])
     fields = {"A1d": np.zeros(1) if kzero else const["A1"], "B1d": const["B1"], "C1d": const["C1"],
@@ -259,7 +259,8 @@ def _certify_flops(n, p, nu, m, ng):
     base = (2 * nu * n + 2 * p * nu + m + ng * (2 * nu + 4 * n + 12) + 2 * nu + 2 * n + 2
             + 2 * nu * nu + 2 * nu * n + 2 * p * nu + 2 * p + 3 + nu * (nu + 3) + 12)
     chol = p * (p + 1) * (2 * p + 1) // 6 + p * (p + 1)
-    kkt = n + p * (2 * nu + 4 * n + 6) + chol + p * (p + 1) * (p + 2) // 2 + p + 8 + 4 * p + 4 * p
+    # ||L^-1||_F column by column: p columns, each a full forward substitution (2a + 3 for row a)
+    kkt = n + p * (2 * nu + 4 * n + 6) + chol + p * (p * p + 2 * p) + p + 8 + 4 * p + 4 * p
     return base + kkt
 
 
@@ -269,7 +270,7 @@ def _solve_flops(p):
 
 
 def _law_flops(n, m, k, q):
-    return 2 * n + 2 + k * (2 * n + 6) + q * (2 * n + 6) + m * (2 * n + 5) + 4
+    return 4 * n + 2 + k * (2 * n + 6) + q * (2 * n + 6) + m * (2 * n + 5) + 4
 
 
 def _feasibility_flops(net, compensated=False):
@@ -284,10 +285,10 @@ def _feasibility_flops(net, compensated=False):
 
 
 def _wcet_polish(built, dims, tables):
-    net, pol = built.net, None
-    n, p, m = net.n, net.n_units, net.m
     from .polish import Polisher
 
+    net = built.net
+    n, p, m = net.n, net.n_units, net.m
     pol = Polisher(net)
     nu, ng = pol.H.shape[0], int(pol.gen.size)
     kzero = not np.any(built.gain)

@@ -34,7 +34,7 @@ after writing the report.
 Usage::
 
     python reports/embedded.py --nets /tmp/nets           # all input-bounded problems (tens of minutes)
-    python reports/embedded.py --only seed --nets /tmp/nets
+    python reports/embedded.py --only seed --nets /tmp/nets --update   # rerun one problem's rows
 
 Writes ``OUT/embedded.md`` and ``OUT/embedded.json`` (default OUT: ``reports/``).
 """
@@ -254,6 +254,8 @@ def main(argv=None):
     ap.add_argument("--only", nargs="*", default=None, help="problem names (default: every input-bounded one)")
     ap.add_argument("--states", type=int, default=2000, help="states per problem: vertices + random (default 2000)")
     ap.add_argument("--out", default=str(HERE), help="output directory (default: reports/)")
+    ap.add_argument("--update", action="store_true",
+                    help="keep the rows of OUT/embedded.json for the problems not run now (default: replace)")
     args = ap.parse_args(argv)
     from lurie_cert.io import load_problem
     from lurie_cert.mpc import as_qp
@@ -281,6 +283,11 @@ def main(argv=None):
                     failed.append(f"{meta['name']} {dtype} {objective}")
                 rows.append(row)
     out = Path(args.out)
+    if args.update and (out / "embedded.json").exists():
+        ran = {r["problem"] for r in rows}
+        old = [r for r in json.loads((out / "embedded.json").read_text()) if r["problem"] not in ran]
+        rows = sorted(old + rows, key=lambda r: r["problem"])
+        failed += [f"{r['problem']} {r['dtype']} {r['objective']}" for r in old if not r["ok"]]
     (out / "embedded.json").write_text(json.dumps(rows, indent=1) + "\n")
     (out / "embedded.md").write_text(markdown(rows))
     print(markdown(rows))

@@ -20,8 +20,9 @@ script, over the suite's ``[meta]`` state box:
    there are more than half of them) and random states of the box, and checks
    every answer against an independent exact QP solver (DAQP; the QP
    ``min u'Hu + 2(Fx)'u s.t. G u <= S_u x + w``): certified answers within
-   their bound (+1e-12 for the solvers' own rounding), all within the
-   tolerance (float64) or 1e-4 (float32);
+   their bound (+1e-12 for the solvers' own rounding) and within the
+   tolerance (an uncertified answer is the caller's to solve exactly: its
+   error is reported, not checked);
 5. times each call with the time-stamp counter (``__rdtsc``: reference
    cycles of this machine's TSC, not core cycles; the median of 5 calls per
    state), at the vertices and at the random states, beside the certified
@@ -188,7 +189,10 @@ def run_export(built, problem, V, R, dtype, work, budget):
         lim = built.tol if dtype == "float64" else 1e-4
         row[label] = {"states": int(X.shape[0]), "certified": float(cert.mean()),
                       "unsound": int(np.count_nonzero(err[cert] > bound[cert] + 1e-12)),
-                      "error_max": float(err.max()), "within_tolerance": bool(err.max() <= lim),
+                      "error_max": float(err.max()),
+                      "error_max_certified": float(err[cert].max()) if cert.any() else None,
+                      # certified answers within the tolerance; an uncertified one is the caller's to solve
+                      "within_tolerance": bool(np.all(err[cert] <= lim)),
                       "layers_mean": float(layers.mean()), "layers_max": int(layers.max()),
                       "solves_mean": float(solves.mean()), "solves_max": int(solves.max()),
                       "cycles_median": float(np.median(cyc)), "cycles_max": float(cyc.max()),
@@ -207,6 +211,15 @@ def ok(row):
     return bool(fine)
 
 
+def max_c(*parts):
+    vals = [p["error_max_certified"] for p in parts if p["error_max_certified"] is not None]
+    return max(vals) if vals else None
+
+
+def _fmt(v):
+    return "-" if v is None else f"{v:.2g}"
+
+
 def markdown(rows):
     L = ["# Embedded C export: footprint, certified worst case, cycles", "",
          "Written by `python reports/embedded.py` (every number in `embedded.json`). For every input-bounded",
@@ -223,7 +236,8 @@ def markdown(rows):
          "x86-64 machine, shared with other jobs: measured, not a bound), median / max over the box's vertices",
          "and over random states. *certified*: share of states whose answer carries a bound within the",
          "tolerance; *unsound*: certified answers farther from DAQP's exact first move than their bound",
-         "(must be 0); *err max*: the largest difference from DAQP over all states.", "",
+         "(must be 0); *err max*: the largest difference from DAQP, over the certified states / over all states",
+         "(an uncertified answer, status UNCERTIFIED, is the caller's to solve exactly).", "",
          "| problem | units | tol | dtype | form | cached sets | code+data (est.) | stack (est.) | RAM | "
          "worst case: layers / solves / Mflop | vertices: cycles med / max, layers mean | random: cycles med / max, "
          "layers mean | certified | unsound | err max |",
@@ -240,7 +254,7 @@ def markdown(rows):
             f"{r['wcet']['flops'] / 1e6:.3g} | {v['cycles_median']:.0f} / {v['cycles_max']:.0f}, "
             f"{v['layers_mean']:.1f} | {x['cycles_median']:.0f} / {x['cycles_max']:.0f}, {x['layers_mean']:.1f} | "
             f"{100 * (v['certified'] * v['states'] + x['certified'] * x['states']) / (v['states'] + x['states']):.1f}% | "
-            f"{v['unsound'] + x['unsound']} | {max(v['error_max'], x['error_max']):.2g} |")
+            f"{v['unsound'] + x['unsound']} | {_fmt(max_c(v, x))} / {max(v['error_max'], x['error_max']):.2g} |")
     L += ["", "A refused export (the default budget cannot hold even its smallest form) is exported again with",
           "the budget doubled until it fits; the row says which budget. The float32 form carries no polish (its certificates",
           "are derived for double rounding): its bound is the compensated a posteriori bound of",

@@ -268,6 +268,8 @@ def main(argv=None):
     ap.add_argument("--only", nargs="*", default=None, help="problem names (default: every input-bounded one)")
     ap.add_argument("--states", type=int, default=2000, help="states per problem: vertices + random (default 2000)")
     ap.add_argument("--out", default=str(HERE), help="output directory (default: reports/)")
+    ap.add_argument("--no-build", action="store_true",
+                    help="only the networks already in --nets (the others are left out and listed)")
     ap.add_argument("--update", action="store_true",
                     help="keep the rows of OUT/embedded.json for the problems not run now (default: replace)")
     args = ap.parse_args(argv)
@@ -289,6 +291,10 @@ def main(argv=None):
             for tol, dtype, objective in ((1e-6, "float64", "mean"), (1e-6, "float64", "worst-case"),
                                           (1e-4, "float32", "mean")):
                 print(f"{meta['name']}: tol {tol:g}, {dtype}, {objective}", flush=True)
+                tag = f"{meta['name']}_{tol:g}" + ("_wc" if objective == "worst-case" else "")
+                if args.no_build and not (Path(nets) / f"{tag}.npz").exists():
+                    print(f"  left out: {tag} not built", flush=True)
+                    continue
                 built = build(path, meta, tol, nets, objective)
                 row = {"problem": meta["name"], "units": int(built.net.n_units), "tol": tol, "objective": objective,
                        **run_export(built, qp, V, R, dtype, work, 262_144)}

@@ -22,6 +22,10 @@
 #include <stdint.h>
 #include <stddef.h>
 
+/* The one definition of the kernel's ABI: bump it whenever lc_dims, lc_weights or an entry
+ * point changes (lurie_cert/_kernel_build.py reads it; the loader refuses a kernel built for another). */
+#define LC_ABI_VERSION 6
+
 /* LC_POLISH 0 compiles the layers, the Lipschitz exit and the a priori bound only
  * (the C export's layers-only form, which carries no polish data). */
 #ifndef LC_POLISH

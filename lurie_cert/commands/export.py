@@ -2,7 +2,7 @@
 
 from ..errors import InputError
 from . import Outcome
-from ._common import add_json
+from ._common import add_json, require_network_file
 
 __all__ = ["register", "run"]
 
@@ -48,6 +48,7 @@ def run(args):
         raise InputError(f"--max-bytes must be positive, found {args.max_bytes}")
     if args.samples < 0:
         raise InputError(f"--samples must be >= 0, found {args.samples}")
+    require_network_file(args.target)
     built = load_network(args.target)
     extra, text_extra = {}, ""
     if args.format == "c":

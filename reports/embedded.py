@@ -238,16 +238,16 @@ def markdown(rows):
          "tolerance; *unsound*: certified answers farther from DAQP's exact first move than their bound",
          "(must be 0); *err max*: the largest difference from DAQP, over the certified states / over all states",
          "(an uncertified answer, status UNCERTIFIED, is the caller's to solve exactly).", "",
-         "| problem | units | tol | dtype | form | cached sets | code+data (est.) | stack (est.) | RAM | "
+         "| problem | units | states | tol | dtype | form | cached sets | code+data (est.) | stack (est.) | RAM | "
          "worst case: layers / solves / Mflop | vertices: cycles med / max, layers mean | random: cycles med / max, "
          "layers mean | certified | unsound | err max |",
-         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         v, x = r["vertices"], r["random"]
         form = r["form"] + (" (worst-case build)" if r.get("objective") == "worst-case" else "")
         refused = f" (refused at 262144; budget {r['budget']})" if "refused" in r else ""
         L.append(
-            f"| {r['problem']} | {r['units']} | {r['tol']:g} | {r['dtype']} | {form} | "
+            f"| {r['problem']} | {r['units']} | {v['states'] + x['states']} | {r['tol']:g} | {r['dtype']} | {form} | "
             f"{r['cached_sets']} of {r['cache_sets_available']} | {r['measured']['size_text_plus_data']} "
             f"({r['footprint_bytes']}){refused} | {r['measured']['stack_usage_sum']} ({r['stack_bytes']}) | "
             f"{r['measured']['size_bss']} | {r['wcet']['layers']} / {r['wcet']['solves']} / "

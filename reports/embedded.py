@@ -216,6 +216,10 @@ def max_c(*parts):
     return max(vals) if vals else None
 
 
+def _certified_share(*parts):
+    return sum(p["certified"] * p["states"] for p in parts) / sum(p["states"] for p in parts)
+
+
 def _fmt(v):
     return "-" if v is None else f"{v:.2g}"
 
@@ -253,11 +257,11 @@ def markdown(rows):
             f"{r['measured']['size_bss']} | {r['wcet']['layers']} / {r['wcet']['solves']} / "
             f"{r['wcet']['flops'] / 1e6:.3g} | {v['cycles_median']:.0f} / {v['cycles_max']:.0f}, "
             f"{v['layers_mean']:.1f} | {x['cycles_median']:.0f} / {x['cycles_max']:.0f}, {x['layers_mean']:.1f} | "
-            f"{100 * (v['certified'] * v['states'] + x['certified'] * x['states']) / (v['states'] + x['states']):.1f}% | "
+            f"{100 * _certified_share(v, x):.1f}% | "
             f"{v['unsound'] + x['unsound']} | {_fmt(max_c(v, x))} / {max(v['error_max'], x['error_max']):.2g} |")
     L += ["", "A refused export (the default budget cannot hold even its smallest form) is exported again with",
-          "the budget doubled until it fits; the row says which budget. The float32 form carries no polish (its certificates",
-          "are derived for double rounding): its bound is the compensated a posteriori bound of",
+          "the budget doubled until it fits; the row says which budget. The float32 form carries no polish",
+          "(its certificates are derived for double rounding): its bound is the compensated a posteriori bound of",
           "docs/design-notes.md, 'The float32 export'; states it cannot certify return UNCERTIFIED.", ""]
     return "\n".join(L)
 

@@ -16,7 +16,8 @@ _LAZY = {
     "optimal_gain": "spectral", "NetworkCertificate": "certify_network",
     "certify_network": "certify_network", "obstruction": "network", "build_network": "build",
     "BuiltNetwork": "netfile", "load_network": "netfile", "save_network": "netfile",
-    "apriori_depth": "bounds", "aposteriori_bound": "bounds", "export_c": "export",
+    "apriori_depth": "bounds", "aposteriori_bound": "bounds", "affine_norm_max": "bounds",
+    "StateRegion": "region", "load_region": "region", "export_c": "export",
     "export_onnx": "export", "simulate_mpc": "simulate", "simulate_network": "simulate",
     "load_problem": "io",
     "Recovery": "converse", "recover": "converse", "recover_from_network": "converse",
@@ -25,6 +26,7 @@ _LAZY = {
     "Verification": "verify", "verify_file": "verify", "verify_certificate": "verify",
     "GainFile": "gainfile", "load_gain": "gainfile", "save_gain": "gainfile", "qp_fingerprint": "gainfile",
     "ClosedLoop": "closed_loop", "ClosedLoopCertificate": "closed_loop", "certify_closed_loop": "closed_loop",
+    "NetworkLoopCertificate": "closed_loop", "certify_network_loop": "closed_loop", "min_layers": "closed_loop",
     # result objects (each with summary() and to_json()) and the functions that return them
     "BuildResult": "build", "NetworkSynthesis": "build", "synthesize_network": "build",
     "EvaluationReport": "netfile", "DepthBound": "bounds", "BatchResult": "fasteval", "evaluate_batch": "fasteval",

@@ -31,7 +31,12 @@ informational and reported so):
 ``kind``
     ``"network"``: the error dynamics of an unrolled MPC network,
     ``e+ = K e + (I-K) D φ(e)`` with φ diagonal and slope-restricted in
-    [0, 1] (docs/design-notes.md §1); or ``"lurie"``: a general Lurie system.
+    [0, 1] (docs/design-notes.md §1); or ``"lurie"``: a general Lurie system;
+    or ``"closed-loop"`` (``lurie-cert closed-loop --json``): regions of the
+    plant's loop (``regions``: value-function sublevel sets and LMI
+    ellipsoids, with ``rate`` and ``ultimate_bound``, for a per-move error
+    ``eps``), each re-derived from ``problem`` and re-checked in numpy
+    (``docs/closed-loop.md``).
 ``certified``, ``rate``
     The claim: ``true`` and the rate ρ in (0, 1).
 ``lyapunov``
@@ -65,6 +70,10 @@ informational and reported so):
 ``depth``, ``tol``, ``error_bound``, ``state_box`` (optional; ``build``)
     The a priori depth for tolerance ``tol`` over the box ``[lo, hi]``,
     recomputed by :func:`lurie_cert.bounds.apriori_depth` (circle only).
+    With ``state_region`` (``kind`` ``"box"``, ``"polytope"`` with ``H``,
+    ``h`` or ``"ellipsoid"`` with ``center``, ``E``; :mod:`lurie_cert.region`)
+    the depth is over that region instead, and ``region_multipliers`` (if
+    any) is the dual point of its Lagrangian bound, checked in numpy.
 ``region`` (optional; regional certificates of state-constrained problems)
     ``active_sets``: per active set met on sampled states, the indices of
     its active units (``active_units``) and degenerate units
@@ -370,7 +379,10 @@ def _verify_document(doc, checks, unverified, claim):
     if schema != SCHEMA:
         raise _Refused("schema", f"{schema!r} is not supported (this verifier reads {SCHEMA!r})")
     checks.append(("schema", True, SCHEMA))
-    kind = _string(doc, "kind", ("network", "lurie"))
+    kind = _string(doc, "kind", ("network", "lurie", "closed-loop"))
+    if kind == "closed-loop":
+        _verify_closed_loop(doc, checks, unverified, claim)
+        return
     regional = doc.get("status") == "regional" and isinstance(doc.get("region"), dict)
     if doc.get("certified") is not True and not regional:  # a regional document claims local certificates
         if doc.get("claim") == "measured":
@@ -386,6 +398,36 @@ def _verify_document(doc, checks, unverified, claim):
         _verify_lurie(doc, checks, claim)
     else:
         _verify_network(doc, checks, unverified, claim)
+
+
+def _verify_closed_loop(doc, checks, unverified, claim):
+    """A closed-loop document (``lurie-cert closed-loop``): its regions re-derived and re-checked in
+    numpy by :func:`lurie_cert.closed_loop.deployed.check_loop_document`."""
+    from .closed_loop.check import check_loop_document
+    from .mpc import MPCProblem
+
+    status = doc.get("status")
+    if status not in ("certified", "regional"):
+        raise _Refused("status", f"the document claims no certificate (status {status!r}, reason: "
+                                 f"{doc.get('reason')})")
+    if (doc.get("certified") is True) != (status == "certified"):
+        raise _Refused("certified", f"must be true exactly for a global claim (status {status!r})")
+    problem, qp = _problem(doc)
+    if not isinstance(problem, MPCProblem):
+        raise _Refused("problem", "a closed-loop document needs the MPC problem (the plant), not a raw QP")
+    fp = qp_fingerprint(qp)
+    claim["fingerprint"] = fp
+    if doc.get("fingerprint") != fp:
+        raise _Refused("fingerprint", f"does not match the problem stored in the document (recomputed {fp[:12]}...)")
+    checks.append(("problem", True, f"MPC problem re-condensed (N = {problem.N}); fingerprint {fp[:12]}... matches"))
+    for name, ok, detail in check_loop_document(doc, problem):
+        if not ok:
+            raise _Refused(name, detail)
+        checks.append((name, True, detail))
+    unverified.append(("moves", f"the claim assumes: {doc.get('moves')}; that the network file delivers such "
+                                "moves is what verifying the network file checks"))
+    claim.update({"kind": "closed-loop", "status": status, "rate": doc.get("rate"), "eps": doc.get("eps"),
+                  "regions": [r.get("method") for r in doc["regions"]]})
 
 
 def _verify_lurie(doc, checks, claim):
@@ -497,18 +539,36 @@ def _verify_depth(doc, net, K, P, rate, order, checks, claim):
     depth = _scalar(doc, "depth")
     tol = _scalar(doc, "tol")
     eb = _scalar(doc, "error_bound")
-    box = doc.get("state_box")
-    if not (isinstance(box, list) and len(box) == 2):
-        raise _Refused("state_box", "must be [lo, hi]")
-    lo = _array({"lo": box[0]}, "lo", shape=(net.n,), where="state_box")
-    hi = _array({"hi": box[1]}, "hi", shape=(net.n,), where="state_box")
-    if np.any(lo > hi):
-        raise _Refused("state_box", "lo exceeds hi")
+    from .region import StateRegion, region_from_mapping
+
     if not tol > 0:
         raise _Refused("tol", "must be positive")
-    b = _recheck_depth(net, K, P, rate, lo, hi, tol, depth, eb, region="box", claimant="document")
+    spec = doc.get("state_region")
+    mult = None
+    if spec is not None and not (isinstance(spec, dict) and spec.get("kind") == "box"):
+        if not isinstance(spec, dict) or spec.get("kind") not in ("polytope", "ellipsoid"):
+            raise _Refused("state_region", "must be an object with kind box, polytope or ellipsoid")
+        keys = ("H", "h") if spec["kind"] == "polytope" else ("center", "E")
+        try:
+            reg = region_from_mapping({spec["kind"]: {k: spec.get(k) for k in keys}}, n=net.n,
+                                      where="state_region")
+        except InputError as exc:
+            raise _Refused("state_region", str(exc)) from None
+        what = spec["kind"]
+    else:
+        box = doc.get("state_box")
+        if not (isinstance(box, list) and len(box) == 2):
+            raise _Refused("state_box", "must be [lo, hi]")
+        lo = _array({"lo": box[0]}, "lo", shape=(net.n,), where="state_box")
+        hi = _array({"hi": box[1]}, "hi", shape=(net.n,), where="state_box")
+        if np.any(lo > hi):
+            raise _Refused("state_box", "lo exceeds hi")
+        reg, what = StateRegion.box(lo, hi), "box"
+    if doc.get("region_multipliers") is not None:
+        mult = _array(doc, "region_multipliers")
+    b = _recheck_depth(net, K, P, rate, reg, tol, depth, eb, region=what, claimant="document", multipliers=mult)
     checks.append(("depth", True, f"a priori depth {b.depth} recomputed: error bound {b.error_bound:.3g} <= tol "
-                                  f"{tol:g} over the box"))
+                                  f"{tol:g} over the {what}"))
     claim.update({"depth": int(b.depth), "tol": tol, "error_bound": eb})
 
 
@@ -609,7 +669,8 @@ def verify_network_file(path, *, public_key=None, problem=None, arrays=None) -> 
     claim = {"kind": "network file", "claim": built.claim, "fingerprint": fp, "depth": int(built.depth), "tol": float(built.tol),
              "units": int(built.net.n_units), "formulation": built.net.formulation,
              "scaling": built.net.scaling,
-             "region": [np.asarray(built.region_lo).tolist(), np.asarray(built.region_hi).tolist()]}
+             "region": [np.asarray(built.region_lo).tolist(), np.asarray(built.region_hi).tolist()],
+             "state_region": built.state_region.to_json()}
     if built.certified:
         claim.update({"rate": float(built.rate), "error_bound": float(built.error_bound)})
     return Verification(True, "network file", str(path), tuple(checks), tuple(unverified), None, claim)

@@ -61,7 +61,8 @@ def run(args):
             rows = ", ".join(str(i) for i in bad[:10]) + (" ..." if bad.size > 10 else "")
             raise InfeasibleStateError(
                 f"{args.states}: {bad.size} of {X.shape[0]} states are infeasible (no input sequence meets "
-                f"the constraints; states {rows}, numbered from 0; first x = {format_state(X[bad[0]])}): {sol.reason[bad[0]]}; "
+                f"the constraints; states {rows}, numbered from 0; first x = {format_state(X[bad[0]])}): "
+                f"{sol.reason[bad[0]]}; "
                 f"'lurie-cert feasible-set' computes the feasible states", states=bad)
         m = problem.m
         # u*_0 satisfies the input bounds; the solver's rounding may not (10.000000000000021 for

@@ -50,6 +50,13 @@ def run(args):
         raise InputError(f"--samples must be >= 0, found {args.samples}")
     require_network_file(args.target)
     built = load_network(args.target)
+    if built.region is not None and built.region.kind != "box":
+        from ..errors import NotCertifiable
+
+        # the exported code tests membership in the box region_lo..region_hi only; over the bounding
+        # box of a polytope or an ellipsoid it would apply the a priori bound outside the region
+        raise NotCertifiable(f"{args.target}: the network is certified over {built.region.describe()}; the "
+                             "exported code can only test a box, so it is not exported (build over a box)")
     extra, text_extra = {}, ""
     if args.format == "c":
         ex = c_export(built, max_bytes=args.max_bytes, dtype=args.dtype)

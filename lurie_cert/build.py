@@ -42,6 +42,7 @@ STRUCTURES = ("full", "diagonal", "scalar")  # the gains ``structure=`` allows
 # candidate is measured with the first; the best three with all of them.
 SCHEDULES = (PolishSchedule(1, 1, 8), PolishSchedule(1, 1, 4), PolishSchedule(2, 1, 8),
              PolishSchedule(4, 1, 8), PolishSchedule(8, 2, 8), PolishSchedule(16, 4, 8))
+OBJECTIVES = ("mean", "worst-case")
 _SIMD = 4  # a layer runs over SIMD lanes of states; the polish is scalar
 # Schedules tried for a network without a convergence certificate, each with and without the
 # active-set cache: its single-pivot search moves one unit per solve, so it needs more steps,
@@ -269,6 +270,16 @@ def _work(net, K, schedule_result, problem_sizes):
     solve = (p / 2) ** 3 / 6 + nu * nu + nu * (n + p)
     return float(np.mean(schedule_result.layers) * _layer_cost(p, K)
                  + np.mean(schedule_result.solves) * solve)
+
+
+def _worst_work(row, depth, sched, problem_sizes):
+    """Certified worst-case multiply-adds per state (the cost model of _work): every layer to the
+    depth, and every polish attempt the schedule allows with its every step solved, all units active."""
+    p, nu, n = problem_sizes
+    calls = len(range(sched.first, depth, sched.every)) if sched.steps else 0
+    per_call = sched.steps + (1 if row["cached_sets"] else 0)
+    solve = p ** 3 / 6 + nu * nu + nu * (n + p)
+    return float(depth * row["layer_cost"] + calls * per_call * solve)
 
 
 _MEASURE_CAP = 4096  # layers run on the samples to measure a network without a certificate
@@ -547,7 +558,7 @@ def soft_violation_bound(problem, weight, box_lo, box_hi) -> tuple[float, dict]:
 
 def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formulation="merged",
                   scaling="auto", structure="full", check_samples=2000, cache_samples=None, seed=0,
-                  soft=None, feasible_part=False, scheduler=None, progress=None) -> BuildResult:
+                  soft=None, feasible_part=False, scheduler=None, objective="mean", progress=None) -> BuildResult:
     """Build a network with a certified depth and the cheapest measured work; raise if it cannot.
 
     Parameters
@@ -596,6 +607,12 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
         constraints) measures its polish schedules: a Dask scheduler's
         address, or ``"local"`` for a local Dask cluster (``dask`` extra);
         default: in this process.
+    objective : {"mean", "worst-case"}
+        ``"mean"``: the least measured mean work among the candidates whose
+        certified layer count (depth x layer cost) is within twice the
+        smallest; ``"worst-case"``: the least certified worst-case work,
+        depth x layer cost plus every polish attempt the schedule allows
+        (no polish is a candidate too), then the least mean work.
     progress : callable, optional
         Called with one-line strings (the CLI prints them on stderr).
 
@@ -609,6 +626,8 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
     from .polish import ActiveSetCache, unit_pattern
 
     _check_options(formulation, scaling, structure)
+    if objective not in OBJECTIVES:
+        raise InputError(f"objective must be one of {', '.join(OBJECTIVES)}, found {objective!r}")
     say = progress or (lambda s: None)
     if not (np.isfinite(tol) and tol > 0):
         raise InputError(f"the tolerance must be positive and finite, found {tol}")
@@ -712,6 +731,8 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
     def candidate(i, sched):
         info, base, caches = bases[i]
         net, K = base.net, base.gain
+        if not sched.steps:  # no polish: no cache to carry
+            return replace(base, polish=sched, cache=None)
         if n_cache and (i, sched.first) not in held:
             held.clear()
             # the guesses at the schedules' first layers, continuing one run as far as needed
@@ -758,26 +779,42 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
     if not ok_rows:
         raise NotCertifiable("no candidate gain has a verified certificate that meets the tolerance "
                              "on every sampled state")
-    # A real-time budget is sized by the certified worst case (depth x layer cost): keep the
-    # candidates within twice the smallest one, then the least measured work among them.
-    worst = min(r[0]["depth"] * r[0]["layer_cost"] for r in ok_rows)
-    near = [r for r in ok_rows if r[0]["depth"] * r[0]["layer_cost"] <= 2.0 * worst]
-    best = min(near, key=lambda r: (r[0]["work"], r[0]["depth"] * r[0]["layer_cost"]))
+    if objective == "worst-case":  # the polish only adds to the worst case: no polish is a candidate
+        for i in range(len(bases)):
+            measure(i, PolishSchedule(1, 1, 0))
+    for r in ok_rows:
+        base = bases[r[1]][1]
+        r[0]["worst_work"] = _worst_work(r[0], base.depth, r[2], (base.net.n_units, qp.nu, qp.n))
+    if objective == "worst-case":
+        best = min(ok_rows, key=lambda r: (r[0]["worst_work"], r[0]["work"]))
+    else:
+        # keep the candidates within twice the smallest certified layer count, then the least
+        # measured work among them
+        worst = min(r[0]["depth"] * r[0]["layer_cost"] for r in ok_rows)
+        near = [r for r in ok_rows if r[0]["depth"] * r[0]["layer_cost"] <= 2.0 * worst]
+        best = min(near, key=lambda r: (r[0]["work"], r[0]["depth"] * r[0]["layer_cost"]))
     least = min(r[0]["work"] for r in ok_rows)
     row, i_best, sched_best = best
     built = candidate(i_best, sched_best)  # the same cache as measured (deterministic from the samples)
     res = evaluate_batch(built, X)  # the chosen network on every sampled state and vertex
     err = U_star.error(res.U, res.bound)
     fastest = min((r for r in rows if r.get("certified")), key=lambda r: r["rate"])
-    why = (f"the least measured work on the sampled states ({row['work']:.0f} multiply-adds per state; "
-           f"{least:.0f} for the cheapest candidate of any worst case) among the candidates whose "
-           f"certified worst case is within twice the smallest ({row['depth']} layers here; cost model: "
-           f"layers x units^2 (x2 for K != 0) / {_SIMD} SIMD lanes + solves x ((units/2)^3/6 + nu^2 + "
-           f"nu (n + units)))")
+    if objective == "worst-case":
+        why = (f"the least certified worst-case work ({row['worst_work']:.0f} multiply-adds per state: "
+               f"{row['depth']} layers and every polish attempt of its schedule, {row['schedule']}), then the "
+               f"least measured work ({row['work']:.0f}; {least:.0f} for the cheapest candidate); cost model: "
+               f"layers x units^2 (x2 for K != 0) / {_SIMD} SIMD lanes + solves x (units^3/6 + nu^2 + "
+               f"nu (n + units)) in the worst case, (units/2)^3/6 in place of units^3/6 on average")
+    else:
+        why = (f"the least measured work on the sampled states ({row['work']:.0f} multiply-adds per state; "
+               f"{least:.0f} for the cheapest candidate of any worst case) among the candidates whose "
+               f"certified worst case is within twice the smallest ({row['depth']} layers here; cost model: "
+               f"layers x units^2 (x2 for K != 0) / {_SIMD} SIMD lanes + solves x ((units/2)^3/6 + nu^2 + "
+               f"nu (n + units)))")
     if fastest["rate"] < row["rate"] - 1e-12:
         why += (f"; the fastest certified rate {fastest['rate']:.4g} ({fastest['scaling']}, gain "
                 f"{fastest['gain']}) needs more work")
-    chosen = {**row, "why": why}
+    chosen = {**row, "why": why, "objective": objective}
     built = replace(built, provenance={"built_by": "lurie-cert build", "chosen": row,
                                        "samples": int(X.shape[0]), "cache_samples": n_cache,
                                        "seed": int(seed), "structure": structure})
@@ -789,13 +826,13 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
         raise NotCertifiable(f"internal check failed: the network misses the tolerance or its bound at a "
                              f"sampled state (error {err.max():.3g}, tol {tol:.3g}; "
                              f"{U_star.describe(res.U, np.minimum(res.bound, tol))}); refusing to build")
-    extra = {}
+    extra = {"objective": objective}
     if soft_info is not None:
         U_hard = np.asarray(solve_exact(hard, X, raise_infeasible=True).u)[:, : qp.m]
         soft_info["first_move_soft_vs_hard_max"] = float(np.abs(U_star.first - U_hard).max())
         soft_info["first_move_soft_vs_hard_note"] = "measured on the sampled states"
         built = replace(built, provenance={**built.provenance, "soft": soft_info})
-        extra = {"soft": soft_info}
+        extra["soft"] = soft_info
     return _with_feasible_part(BuildResult(built, chosen, tuple(rows), check, extra=extra), feasible_info)
 
 

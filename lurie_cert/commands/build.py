@@ -31,6 +31,11 @@ def register(sub):
     p.add_argument("--samples", type=int, default=2000,
                    help="random states of the box for the measured work and the check (default: 2000)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the samples (default: 0)")
+    p.add_argument("--objective", choices=("mean", "worst-case"), default="mean",
+                   help="candidate choice: mean = the least measured mean work among the candidates whose "
+                        "certified layer count is within twice the smallest (batch evaluation); worst-case = "
+                        "the least certified worst-case work, depth x layer cost + every polish attempt "
+                        "(real-time deployment; no polish is a candidate) (default: mean)")
     add_soft(p)
     p.add_argument("--feasible-part", action="store_true",
                    help="build over the feasible part of the box: sampled states where the MPC has no "
@@ -58,6 +63,7 @@ def run(args):
     res = build_network(problem, tol=args.tol, region=region, structure=args.structure,
                         scaling=args.scaling, check_samples=args.samples, seed=args.seed,
                         soft=args.soft, feasible_part=args.feasible_part, scheduler=args.scheduler,
+                        objective=args.objective,
                         progress=progress_printer())
     save_network(args.out, res.built, sign_key=args.sign)
     data = {**res.to_json(), **_certificate_fields(res.built), "out": args.out, "signed": bool(args.sign)}

@@ -416,9 +416,13 @@ static int lc_pivot(const lc_dims *d, const lc_weights *w, const double *x, cons
                     double *bound, int32_t *solves)
 {
     const int p = d->p;
-    int A[p];
-    double sig[p], t[p], y[p], vn[p], uf[d->m > 0 ? d->m : 1];
-    uint64_t seen[d->psteps > 0 ? d->psteps : 1];
+    LC_WORK(int, A, p, LC_P);
+    LC_WORK(double, sig, p, LC_P);
+    LC_WORK(double, t, p, LC_P);
+    LC_WORK(double, y, p, LC_P);
+    LC_WORK(double, vn, p, LC_P);
+    LC_WORK(double, uf, d->m > 0 ? d->m : 1, LC_M1);
+    LC_WORK(uint64_t, seen, d->psteps > 0 ? d->psteps : 1, LC_PS);
     for (int step = 0; step < d->psteps; step++) {
         (*solves)++;
         int k = 0;

@@ -567,7 +567,7 @@ def _core_source(built, form, pol, const, names, emit, dims, n, m, p):
         pconst, ng = "", 0
     defines = (f"#define LC_STATIC_WORK 1\n#define LC_P {p}\n#define LC_N {n}\n#define LC_NU {nu}\n"
                f"#define LC_M1 {max(m, 1)}\n#define LC_CW {max(dims['cwords'], 1)}\n"
-               f"#define LC_POLISH {1 if polish else 0}")
+               f"#define LC_POLISH {1 if polish else 0}\n#define LC_PS {max(sched.steps if polish else 1, 1)}")
     region = (_c_array("ln_region_lo", built.region_lo) + "\n" + _c_array("ln_region_hi", built.region_hi))
     return f"""/* lurie_net.c: unrolled MPC network, exported by lurie-cert.
  *

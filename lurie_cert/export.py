@@ -32,13 +32,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from .errors import InputError
+from .io import temp_beside
 
 __all__ = ["c_source", "c_export", "CExport", "export_c", "write_c", "mean_work", "onnx_model", "export_onnx",
            "certificate_lines", "FORMATS", "DTYPES", "DEFAULT_MAX_BYTES"]
@@ -1166,10 +1166,10 @@ def _write_all(files):
     tmps = []
     try:
         for path, content in files.items():
-            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".lurie-", suffix=path.suffix)
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(content.encode() if isinstance(content, str) else content)
+            tmp = temp_beside(path)  # the user's umask, as every other output
             tmps.append((tmp, path))
+            with open(tmp, "wb") as fh:
+                fh.write(content.encode() if isinstance(content, str) else content)
         for tmp, path in tmps:
             os.replace(tmp, path)
     finally:

@@ -37,6 +37,7 @@ __all__ = [
     "problem_from_mapping",
     "load_states",
     "load_matrix",
+    "temp_beside",
     "npz_has_format",
     "lurie_cert_file_kind",
     "save_array",
@@ -341,6 +342,24 @@ def load_states(path, n) -> np.ndarray:
     return X
 
 
+def temp_beside(path) -> str:
+    """A new empty temporary file beside ``path`` (``O_EXCL``), mode 0666 less the user's umask.
+
+    ``tempfile.mkstemp`` would force 0600 on every output; this file gets the
+    mode ``open(path, "w")`` would give ``path``.  The caller renames or removes it.
+    """
+    import secrets
+
+    path = Path(path)
+    tmp = str((path.parent or Path(".")) / f".{path.name}.{secrets.token_hex(6)}.tmp{path.suffix}")
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot write here ({exc.strerror})") from None
+    os.close(fd)
+    return tmp
+
+
 def atomic_write(path, writer) -> None:
     """Call ``writer(tmp_path)`` and move the result to ``path`` only on success.
 
@@ -348,19 +367,12 @@ def atomic_write(path, writer) -> None:
     0666 less the user's umask, as ``open(path, "w")`` would create ``path``
     (``tempfile.mkstemp`` would force 0600 on every output).
     """
-    import secrets
-
     path = Path(path)
     if path.parent and not path.parent.exists():
         raise InputError(f"{path}: directory {path.parent} does not exist")
     if path.is_dir():
         raise InputError(f"{path}: is a directory, expected a file name")
-    tmp = str((path.parent or Path(".")) / f".{path.name}.{secrets.token_hex(6)}.tmp{path.suffix}")
-    try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
-    except OSError as exc:
-        raise InputError(f"{path}: cannot write here ({exc.strerror})") from None
-    os.close(fd)
+    tmp = temp_beside(path)
     try:
         writer(tmp)
         os.replace(tmp, path)

@@ -165,6 +165,21 @@ def test_network_files_get_the_umask_too(net_files, tmp_path):
     assert (tmp_path / "n.npz").stat().st_mode & 0o777 == 0o644
 
 
+@pytest.mark.skipif(os.name == "nt", reason="POSIX modes")
+def test_the_c_export_gets_the_umask_too(net_files, tmp_path):
+    from lurie_cert.export import export_c
+    from lurie_cert.netfile import load_network
+
+    old = os.umask(0o022)
+    try:
+        export_c(load_network(net_files["zero"]), tmp_path / "c")
+    finally:
+        os.umask(old)
+    files = sorted((tmp_path / "c").iterdir())
+    assert files and all(f.stat().st_mode & 0o777 == 0o644 for f in files)
+    assert not [f for f in files if f.name.startswith(".")]  # no temporary file left
+
+
 # --------------------------------------------------------------------------
 # the README's main job and the package
 # --------------------------------------------------------------------------

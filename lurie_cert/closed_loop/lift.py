@@ -84,7 +84,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .._util import readonly
-from ..errors import DimensionError, InputError
+from ..errors import DimensionError, InputError, NotStraddling, StateDependentThresholds
 from ..lurie import LurieSystem
 from ..mpc import MPCProblem
 from ..network import as_gain, implicit_network, unroll
@@ -392,14 +392,6 @@ def _loop_iv(problem, layers_per_step, warm_start, saturate):
                             "origin is not an equilibrium of the loop; the certificates here are about "
                             "the origin")
     return _flag(warm_start, "warm_start"), _flag(saturate, "saturate")
-
-
-class NotStraddling(InputError):
-    """Input bounds exclude 0: the origin is not an equilibrium."""
-
-
-class StateDependentThresholds(Exception):
-    """The network's thresholds depend on x (state constraints): refused with the reason."""
 
 
 def closed_loop(problem: MPCProblem, *, layers_per_step: int | None, warm_start: bool = True,

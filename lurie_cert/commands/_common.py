@@ -2,19 +2,20 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from ..errors import InputError
 from ..io import load_matrix
 
-__all__ = ["require_network_file", "add_json", "add_soft", "soft_problem", "gain_option", "gain_value", "parse_gain",
+__all__ = ["require_network_file", "check_destination", "add_json", "add_soft", "soft_problem", "gain_option",
+           "gain_value", "parse_gain",
            "parse_box", "add_region", "state_region", "fmt_matrix"]
 
 
 def require_network_file(path) -> None:
     """Refuse, naming the kind of file, anything but a network file where one is needed."""
-    from pathlib import Path
-
     from ..io import lurie_cert_file_kind
 
     kind = lurie_cert_file_kind(path)
@@ -25,6 +26,20 @@ def require_network_file(path) -> None:
     if Path(path).suffix.lower() in (".toml", ".mat", ".npz"):
         raise InputError(f"{path}: this is a problem file, not a network file: make one with "
                          f"'lurie-cert build {path} --tol TOL --state-box lo:hi,... --out NET.npz'")
+
+
+def check_destination(path, suffixes, flag) -> None:
+    """Refuse a bad output path before any work, so nothing is half written."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.suffix.lower() not in suffixes:
+        raise InputError(f"{flag} {path}: must end in {' or '.join(suffixes)}")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"{flag} {path}: directory {parent} does not exist")
+    if p.is_dir():
+        raise InputError(f"{flag} {path}: is a directory")
 
 
 def add_json(parser):

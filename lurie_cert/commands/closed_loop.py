@@ -11,14 +11,13 @@ as ``certify`` does; only a global one is ``certified`` with exit 0.
 
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
 from ..io import atomic_write, load_problem, load_states, npz_has_format
 from . import Outcome
-from ._common import add_json, gain_option, gain_value, progress_printer
+from ._common import add_json, check_destination, gain_option, gain_value, progress_printer
 
 __all__ = ["register", "run"]
 
@@ -85,15 +84,7 @@ def register(sub):
 def _report_options(args):
     if args.report is not None and args.states is None:
         raise InputError("--report needs --states FILE (the states whose membership it reports)")
-    if args.report is not None:
-        path = Path(args.report)
-        if path.suffix.lower() != ".json":
-            raise InputError(f"--report {args.report}: must end in .json")
-        parent = path.parent if str(path.parent) else Path(".")
-        if not parent.is_dir():
-            raise InputError(f"--report {args.report}: directory {parent} does not exist")
-        if path.is_dir():
-            raise InputError(f"--report {args.report}: is a directory")
+    check_destination(args.report, (".json",), "--report")
     if not (args.time_budget > 0 and args.time_budget < float("inf")):
         raise InputError(f"--time-budget must be a positive number of seconds, found {args.time_budget}")
 

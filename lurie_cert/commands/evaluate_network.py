@@ -32,24 +32,11 @@ from .._util import format_state, jsonable
 from ..errors import InputError
 from ..io import atomic_write, load_states, save_array
 from . import Outcome
+from ._common import check_destination
 
 __all__ = ["run_network", "write_report"]
 
 _F32_SAMPLE = 20000
-
-
-def _check_destination(path, suffixes, flag):
-    """Refuse a bad output path before any work, so nothing is half written."""
-    if path is None:
-        return
-    p = Path(path)
-    if p.suffix.lower() not in suffixes:
-        raise InputError(f"{flag} {path}: must end in {' or '.join(suffixes)}")
-    parent = p.parent if str(p.parent) else Path(".")
-    if not parent.is_dir():
-        raise InputError(f"{flag} {path}: directory {parent} does not exist")
-    if p.is_dir():
-        raise InputError(f"{flag} {path}: is a directory")
 
 
 _METHODS = ("network", "polished", "exact", "none")
@@ -106,8 +93,8 @@ def run_network(args):
         raise InputError(f"--tol must be positive and finite, found {tol}")
     if args.threads is not None and args.threads < 1:
         raise InputError(f"--threads must be at least 1, found {args.threads}")
-    _check_destination(args.output, (".npy", ".csv"), "--output")
-    _check_destination(args.report, (".csv", ".json"), "--report")
+    check_destination(args.output, (".npy", ".csv"), "--output")
+    check_destination(args.report, (".csv", ".json"), "--report")
     built = load_network(args.target, public_key=args.public_key)
     X = load_states(args.states, built.n)
     dtype = np.float32 if args.float32 else np.float64

@@ -326,8 +326,12 @@ class _Reference:
     def __init__(self, qp, X, U_full):
         self.qp, self.X = qp, X
         self.U = np.array(U_full, dtype=float)
-        self.first = self.U[:, : qp.m]
         self.refined = np.zeros(X.shape[0], dtype=bool)
+
+    @property
+    def first(self) -> np.ndarray:
+        """The reference's first moves (as refined so far)."""
+        return self.U[:, : self.qp.m]
 
     def error(self, U_first, bound, rows=None) -> np.ndarray:
         """``|u - u*|_inf`` per state of ``rows`` (all states by default), refined where above ``bound``."""
@@ -340,7 +344,6 @@ class _Reference:
             idx = rows[sus]
             Ur, ok = refine_on_active_set(self.qp, self.X[idx], self.U[idx])
             self.U[idx[ok]] = Ur[ok]
-            self.first = self.U[:, : self.qp.m]
             self.refined[idx] = True
             err = np.abs(np.asarray(U_first) - self.first[rows]).max(axis=1)
         return err
@@ -350,8 +353,8 @@ class _Reference:
         rows = np.arange(self.X.shape[0]) if rows is None else np.asarray(rows)
         err = self.error(U_first, bound, rows)
         bad = np.flatnonzero(err > np.asarray(bound))
-        parts = [f"state {int(rows[i])} x = [" + ", ".join(f"{v:.6g}" for v in self.X[rows[i]][:6])
-                 + f"] error {err[i]:.3g} > bound {np.asarray(bound)[i]:.3g}" for i in bad[:k]]
+        parts = [f"state {int(rows[i])} x = {format_state(self.X[rows[i]], k=6)} error {err[i]:.3g} > bound "
+                 f"{np.asarray(bound)[i]:.3g}" for i in bad[:k]]
         return "; ".join(parts) + (" ..." if bad.size > k else "")
 
     def __getitem__(self, rows) -> "_Reference":
@@ -665,10 +668,9 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
     n_cache = Xc.shape[0]
     say(f"build: exact MPC at {X.shape[0] + n_cache} sampled states")
     sol = solve_exact(qp, X)
-    feasible_info = None
-    kept_vertices = None
+    feas, U_exact = np.asarray(sol.feasible), np.asarray(sol.u)
+    feasible_info = kept_vertices = None
     if feasible_part:
-        feas = np.asarray(sol.feasible)
         n_vert = extreme.shape[0]
         frac = float(feas[n_vert:].mean()) if check_samples else float(feas.mean())
         if not feas.any():
@@ -677,27 +679,27 @@ def build_network(problem, *, tol, box_lo=None, box_hi=None, region=None, formul
                                  "computes the feasible states' region)")
         say(f"build: {int(feas.sum())} of {feas.size} sampled states are feasible; building over them")
         kept_vertices = int(feas[:n_vert].sum())
-        X, sol = X[feas], solve_exact(qp, X[feas])
+        X, U_exact = X[feas], U_exact[feas]
         feasible_info = {"feasible_fraction": frac,
                          "feasible_fraction_scope": f"measured on {int(check_samples)} random states of the region",
                          "claims": "about the feasible states of the region only; infeasible states are "
                                    "reported as infeasible at run time, never with a bound"}
-        if n_cache:
-            Vc, _, csol = fixed_point(probe, Xc, raise_infeasible=False)
-            Xc, Vc = Xc[np.asarray(csol.feasible)], Vc[np.asarray(csol.feasible)]
-    elif not np.all(sol.feasible):
-        bad = np.flatnonzero(~np.asarray(sol.feasible))
+    elif not feas.all():
+        bad = np.flatnonzero(~feas)
         raise InfeasibleStateError(
             f"{bad.size} of {X.shape[0]} sampled states of the region are infeasible (the MPC has no input "
             f"sequence that meets its constraints there), first: state {bad[0]} (0-based) x = "
             f"{format_state(X[bad[0]])}; use "
             f"--feasible-part to build over the feasible part of the box, or 'lurie-cert feasible-set' to "
             f"find a region of feasible states", states=bad)
-    U_star = _Reference(qp, X, sol.u)
-    if not feasible_part:
-        Vc = fixed_point(probe, Xc)[0] if n_cache else None
-    optimal = unit_pattern(Vc, *probe.thresholds(Xc)) if n_cache and Xc.shape[0] else None
-    n_cache = Xc.shape[0]
+    U_star = _Reference(qp, X, U_exact)
+    Vc = None
+    if n_cache:  # the cache's samples: the infeasible ones dropped with --feasible-part, refused without
+        Vc, _, csol = fixed_point(probe, Xc, raise_infeasible=not feasible_part)
+        keep = np.asarray(csol.feasible)
+        Xc, Vc = Xc[keep], Vc[keep]
+        n_cache = Xc.shape[0]
+    optimal = unit_pattern(Vc, *probe.thresholds(Xc)) if n_cache else None
     if obs is not None:
         res = _build_measured(qp, mpc, obs, tol, box_lo, box_hi, X, U_star, Xc, optimal, formulation, say,
                               scheduler=scheduler)

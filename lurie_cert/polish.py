@@ -634,7 +634,6 @@ class Polisher:
         # (S_r x + w_r >= 0), and a two-sided unit is feasible only where lo(x) <= hi(x)
         zr = np.asarray(qp.state_only_rows, dtype=int)
         self.zero_S, self.zero_w = np.asarray(qp.S_u)[zr], np.asarray(qp.w)[zr]
-        self.zero_labels = tuple(qp.labels[r] for r in zr) if len(qp.labels) == G.shape[0] else ()
         lox, hix = np.asarray(net.lox), np.asarray(net.hix)
         lo0, hi0 = np.asarray(net.lo0), np.asarray(net.hi0)
         two = np.isfinite(lo0) & np.isfinite(hi0) & ~self.exact
@@ -739,8 +738,8 @@ class Polisher:
         X, sigma = np.atleast_2d(X), np.atleast_2d(sigma)
         Ub = self.point(X, sigma)
         gamma = self.gamma
-        bad = np.any((sigma < 0) & ~self.has_lower, axis=1)
-        bad |= ~self.state_feasibility(X)[0]
+        proven = self.state_feasibility(X)[0]
+        bad = np.any((sigma < 0) & ~self.has_lower, axis=1) | ~proven
         comp = np.zeros(X.shape[0])
         xn = np.linalg.norm(X, axis=1)
         un = np.linalg.norm(Ub, axis=1)
@@ -773,11 +772,12 @@ class Polisher:
         pattern = np.sign(sigma).astype(np.int8) if pattern is None else np.atleast_2d(pattern)
         want = ~(bound <= tol) if tol is not None else np.ones(X.shape[0], dtype=bool)
         if want.any():
-            kkt = self.certify_kkt(X[want], sigma[want], pattern[want], Ub[want], rho_u[want], un[want])
+            kkt = self.certify_kkt(X[want], sigma[want], pattern[want], Ub[want], rho_u[want], un[want],
+                                   proven=proven[want])
             bound[want] = np.minimum(bound[want], kkt)
         return Ub, bound
 
-    def certify_kkt(self, X, sigma, pattern, Ub, rho_u, un) -> np.ndarray:
+    def certify_kkt(self, X, sigma, pattern, Ub, rho_u, un, *, proven=None) -> np.ndarray:
         """The KKT certificate of an active set: a bound linear in the residuals, or inf.
 
         Let ``u_A`` solve the equality-constrained QP of the active set A
@@ -797,12 +797,14 @@ class Polisher:
         below by ``1/||L_S^-1||_F^2`` from the Cholesky factor of the computed
         ``(I - D)_AA``, less its rounding and the distance ``dM`` of ``I - D``
         from ``g H^-1 g'``.  Unlike the duality gap, this does not lose a
-        square root to the slack of general constraints.
+        square root to the slack of general constraints.  ``proven``: the first
+        output of :meth:`state_feasibility` at ``X``, when the caller has it.
         """
         gamma = self.gamma
         s = X.shape[0]
         out = np.full(s, np.inf)
-        proven = self.state_feasibility(X)[0]  # the zero rows, and every active unit's other side
+        if proven is None:  # the zero rows, and every active unit's other side (certify passes its own)
+            proven = self.state_feasibility(X)[0]
         lo, hi = self.net.thresholds(X)
         ax = np.abs(X)
         gu = Ub @ self.g.T

@@ -43,19 +43,16 @@ _METHODS = ("network", "polished", "exact", "none")
 STATUSES = ("certified", "polished", "fallback_exact", "uncertified", "infeasible")
 
 
-def write_report(path, result, method, status=None):
+def write_report(path, result, method, status):
     """Per-state layers used, bound, method, status and region flag, as .csv or .json (atomic).
 
     States are numbered from 0.  ``method`` per state: 0 network (early exit
     or cap), 1 polished, 2 exact fallback, 3 none (infeasible); ``status``
-    per state: an index into ``STATUSES`` (default: from ``method`` and the
-    bound).  An infinite bound is written ``inf`` in the .csv and ``null``
+    per state: an index into ``STATUSES``.  An infinite bound is written ``inf`` in the .csv and ``null``
     in the .json (the package's JSON convention, :func:`lurie_cert._util.jsonable`).
     """
     path = Path(path)
     idx = np.arange(result.layers.size)
-    if status is None:
-        status = np.where(method == 2, 2, np.where(method == 1, 1, np.where(np.isfinite(result.bound), 0, 3)))
     if path.suffix.lower() == ".csv":
         table = np.column_stack([idx, result.layers, result.bound, method, result.inside.astype(int), status])
 

@@ -401,25 +401,11 @@ def _constraint_box(problem, n):
     if not free.any():
         return lo, hi, "the problem's state bounds"
     if not free.all():
-        from scipy.optimize import linprog
+        from .feasible import axis_extent
 
-        from .mpc import as_qp
-
-        qp = as_qp(problem)
-        G, S, w = np.asarray(qp.G), np.asarray(qp.S_u), np.asarray(qp.w)
-        A = np.c_[-S, G]
-        bounds = [(a if np.isfinite(a) else None, b if np.isfinite(b) else None) for a, b in zip(lo, hi)]
-        bounds += [(None, None)] * qp.nu
-        for i in np.flatnonzero(free):
-            for side in (1.0, -1.0):
-                c = np.zeros(n + qp.nu)
-                c[i] = -side
-                r = linprog(c, A_ub=A, b_ub=w, bounds=bounds, method="highs")
-                if r.status == 0:
-                    if side > 0 and not np.isfinite(hi[i]):
-                        hi[i] = -r.fun
-                    elif side < 0 and not np.isfinite(lo[i]):
-                        lo[i] = r.fun
+        ext_lo, ext_hi = axis_extent(problem, lo, hi, np.flatnonzero(free))
+        lo = np.where(np.isfinite(lo), lo, ext_lo)
+        hi = np.where(np.isfinite(hi), hi, ext_hi)
     filled = ~np.isfinite(lo) | ~np.isfinite(hi)
     lo, hi = np.where(np.isfinite(lo), lo, -fill), np.where(np.isfinite(hi), hi, fill)
     src = "the problem's state bounds on the bounded components"

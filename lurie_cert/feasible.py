@@ -33,7 +33,7 @@ import numpy as np
 from .errors import InputError, NotCertifiable
 from .mpc import as_qp
 
-__all__ = ["FeasibleSet", "feasible_set", "largest_box", "MAX_BOX_DIM"]
+__all__ = ["FeasibleSet", "feasible_set", "largest_box", "axis_extent", "MAX_BOX_DIM"]
 
 #: The largest state dimension for which :func:`largest_box` enumerates the box's vertices.
 MAX_BOX_DIM = 12
@@ -101,6 +101,35 @@ def _lifted(qp, lo, hi):
         A = np.vstack([A, np.c_[np.eye(n), np.zeros((n, nu))], np.c_[-np.eye(n), np.zeros((n, nu))]])
         b = np.r_[b, hi, -lo]
     return A, b
+
+
+def axis_extent(problem, lo, hi, axes) -> tuple[np.ndarray, np.ndarray]:
+    """``(lo, hi)``: the feasible states' extent along each of ``axes``, the other components in ``[lo, hi]``.
+
+    One support LP per side and axis, with the state's finite bounds as the
+    LP's variable bounds (infinite ones free).  A side whose LP is unbounded
+    or infeasible keeps the given (possibly infinite) end.
+    """
+    from scipy.optimize import linprog
+
+    qp = as_qp(problem)
+    n, nu = qp.n, qp.nu
+    lo, hi = np.array(lo, dtype=float), np.array(hi, dtype=float)
+    A, b = _lifted(qp, None, None)
+    bounds = [(a if np.isfinite(a) else None, c if np.isfinite(c) else None) for a, c in zip(lo, hi)]
+    bounds += [(None, None)] * nu
+    out_lo, out_hi = lo.copy(), hi.copy()
+    for i in axes:
+        for side in (1.0, -1.0):
+            c = np.zeros(n + nu)
+            c[i] = -side
+            r = linprog(c, A_ub=A, b_ub=b, bounds=bounds, method="highs")
+            if r.status == 0:
+                if side > 0:
+                    out_hi[i] = -r.fun
+                else:
+                    out_lo[i] = r.fun
+    return out_lo, out_hi
 
 
 def feasible_set(problem, *, lo=None, hi=None, directions=None, box_shape=None, box_center=None,
